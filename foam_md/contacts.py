@@ -1,0 +1,105 @@
+"""Contact geometry shared by the interaction models.
+
+A contact joins bubble ``i`` to bubble ``j`` or to a wall. Candidate contacts
+come from a static list of all pairs (small systems) or from a jax-md neighbour
+list in ``OrderedSparse`` format (each pair once, padding index ``n``), plus
+every bubble-wall pair. All arrays have a static length ``c``; ``mask`` marks
+the entries that are real candidates.
+"""
+from typing import Callable, Optional
+
+import numpy as np
+import jax.numpy as jnp
+from jax_md import dataclasses, space as jmd_space
+
+from foam_md.walls import wall_distances
+
+
+@dataclasses.dataclass
+class Contacts:
+  """Candidate contacts, arrays of length ``c``.
+
+  Attributes:
+    i: ``[c]`` first bubble.
+    j: ``[c]`` second bubble, or ``-1`` for a wall contact.
+    wall: ``[c]`` wall index, or ``-1`` for a bubble pair.
+    direction: ``[c, 3]`` unit vector from the centre of ``i`` towards the
+      contact (towards ``j``, or against the wall normal).
+    distance: ``[c]`` centre-centre distance, or centre-plane distance.
+    overlap: ``[c]`` delta = R_i + R_j - d (pairs), R_i - s (walls).
+    mask: ``[c]`` whether the entry is a candidate.
+  """
+  i: jnp.ndarray
+  j: jnp.ndarray
+  wall: jnp.ndarray
+  direction: jnp.ndarray
+  distance: jnp.ndarray
+  overlap: jnp.ndarray
+  mask: jnp.ndarray
+
+  @property
+  def is_wall(self):
+    return self.wall >= 0
+
+
+def all_pairs(n: int):
+  """Static pair indices ``(i, j)`` with ``i < j``, each ``[n (n - 1) / 2]``."""
+  i, j = np.triu_indices(n, 1)
+  return jnp.asarray(i, dtype=jnp.int32), jnp.asarray(j, dtype=jnp.int32)
+
+
+def _safe_unit(dR):
+  d = jmd_space.distance(dR)
+  unit = dR / jnp.where(d > 0, d, 1.)[:, None]
+  # coincident centres have no direction; pick one so that nothing is NaN
+  unit = jnp.where((d > 0)[:, None], unit, jnp.array([1., 0., 0.], dR.dtype))
+  return d, unit
+
+
+def pair_contacts(displacement: Callable, R, radii, i, j, valid=None, margin=0.,
+                  **kwargs) -> Contacts:
+  """Contacts for the bubble pairs ``(i[p], j[p])``.
+
+  Args:
+    displacement: jax-md displacement function.
+    R: ``[n, 3]`` positions. radii: ``[n]``.
+    i, j: ``[p]`` pair indices (``j == n`` marks neighbour-list padding).
+    valid: optional ``[p]`` mask of pairs that exist.
+    margin: pairs whose spheres are further apart than ``margin`` (overlap
+      below ``-margin``) are not candidates.
+  """
+  n = R.shape[0]
+  pad = j >= n
+  j_safe = jnp.where(pad, 0, j)
+  i_safe = jnp.where(i >= n, 0, i)
+  # direction from i to j: displacement(Rj, Ri) = Rj - Ri under minimum image
+  dR = jmd_space.map_bond(lambda a, b: displacement(a, b, **kwargs))(R[j_safe], R[i_safe])
+  d, unit = _safe_unit(dR)
+  overlap = radii[i_safe] + radii[j_safe] - d
+  mask = (~pad) & (i < n) & (overlap > -margin)
+  if valid is not None:
+    mask = mask & valid
+  minus = -jnp.ones_like(i)
+  return Contacts(i_safe, j_safe, minus, unit, d, overlap, mask)
+
+
+def wall_contacts(R, radii, normals, offsets, margin=0.) -> Contacts:
+  """Contacts of every bubble with every wall, ``[n * w]`` entries (bubble-major)."""
+  n, w = R.shape[0], normals.shape[0]
+  s = wall_distances(R, normals, offsets)
+  i = jnp.repeat(jnp.arange(n, dtype=jnp.int32), w)
+  wall = jnp.tile(jnp.arange(w, dtype=jnp.int32), n)
+  overlap = (radii[:, None] - s).reshape(-1)
+  direction = jnp.broadcast_to(-normals[None], (n, w, 3)).reshape(-1, 3)
+  return Contacts(i, -jnp.ones_like(i), wall, direction, s.reshape(-1), overlap,
+                  overlap > -margin)
+
+
+def concatenate(a: Contacts, b: Contacts) -> Contacts:
+  return Contacts(*[jnp.concatenate([x, y]) for x, y in
+                    zip(dataclasses.astuple(a), dataclasses.astuple(b))])
+
+
+def neighbor_pairs(neighbor):
+  """``(i, j)`` of an ``OrderedSparse`` jax-md neighbour list."""
+  return neighbor.idx[0], neighbor.idx[1]

@@ -1,0 +1,112 @@
+"""The Durian model: bubbles are soft spheres with pairwise contact springs.
+
+Contact ``c`` (a bubble pair, or a bubble and a wall) with overlap
+``delta_c > 0`` stores the energy ``(k / alpha) delta_c^alpha`` and carries the
+force ``f_c = k delta_c^(alpha - 1)``; alpha = 2 is Durian's harmonic model
+(energy (k/2) delta^2, force k delta) with k = k_D = gamma / 2 by default, and
+alpha = 5/2 is Hertz-like. Energies in gamma R0^2, forces in gamma R0.
+
+The factories follow ``jax_md.energy``: ``durian(...)`` returns
+``energy_fn(R, **kwargs)`` over all pairs (``smap.pair``) and
+``durian_neighbor_list(...)`` returns ``(neighbor_fn, energy_fn(R, neighbor,
+**kwargs))`` on a jax-md ``OrderedSparse`` neighbour list
+(``smap.pair_neighbor_list``). Radii are per bubble; the pair parameter
+``sigma = R_i + R_j`` comes from jax-md's per-particle combinator.
+"""
+from typing import Callable, Sequence
+
+import jax.numpy as jnp
+from jax_md import partition, smap, space as jmd_space
+
+from foam_md.errors import FoamInputError
+from foam_md.walls import Wall, wall_arrays, wall_distances
+
+
+def durian_pair(dr, sigma, k=0.5, alpha=2.0, **unused_kwargs):
+  """Pair energy ``(k / alpha) max(sigma - dr, 0)^alpha`` for distances ``dr``."""
+  overlap = jnp.maximum(sigma - dr, 0.)
+  return (k / alpha) * overlap ** alpha
+
+
+def contact_force(overlap, k=0.5, alpha=2.0):
+  """Force magnitude ``k delta^(alpha - 1)`` of contacts with overlap ``delta``."""
+  return k * jnp.maximum(overlap, 0.) ** (alpha - 1.)
+
+
+def _check(radii, k, alpha):
+  if not k > 0:
+    raise FoamInputError(f'Durian spring constant k must be > 0, got {k}')
+  if not alpha > 1:
+    raise FoamInputError(f'Durian exponent alpha must be > 1, got {alpha}')
+  if jnp.any(jnp.asarray(radii) <= 0):
+    raise FoamInputError('bubble radii must be positive')
+
+
+def _wall_energy(radii, walls, k, alpha):
+  if not walls:
+    return lambda R: 0.
+  normals, offsets = wall_arrays(walls)
+
+  def energy(R):
+    overlap = radii[:, None] - wall_distances(R, normals, offsets)
+    return jnp.sum(durian_pair(0., overlap, k, alpha))
+  return energy
+
+
+def durian(displacement: Callable, radii, k: float = 0.5, alpha: float = 2.0,
+           walls: Sequence[Wall] = ()) -> Callable:
+  """Durian energy over all pairs (no neighbour list; for small systems).
+
+  Args:
+    displacement: jax-md displacement function.
+    radii: ``[n]`` bubble radii.
+    k: spring constant k_D.
+    alpha: exponent of the energy in the overlap.
+    walls: planar walls, each a contact of every bubble.
+  Returns:
+    ``energy_fn(R, **kwargs)`` with ``R`` ``[n, 3]``; kwargs reach the
+    displacement function (e.g. ``box``).
+  """
+  _check(radii, k, alpha)
+  radii = jnp.asarray(radii, dtype=float)
+  metric = jmd_space.canonicalize_displacement_or_metric(displacement)
+  pair_energy = smap.pair(durian_pair, metric, sigma=(jnp.add, radii),
+                          k=k, alpha=alpha, ignore_unused_parameters=True)
+  wall_energy = _wall_energy(radii, walls, k, alpha)
+
+  def energy_fn(R, **kwargs):
+    return pair_energy(R, **kwargs) + wall_energy(R)
+  return energy_fn
+
+
+def durian_neighbor_list(displacement: Callable, box, radii, k: float = 0.5,
+                         alpha: float = 2.0, walls: Sequence[Wall] = (),
+                         dr_threshold: float = 0.2, **neighbor_kwargs):
+  """Durian energy on a jax-md neighbour list.
+
+  Args:
+    displacement: jax-md displacement function.
+    box: box for ``jax_md.partition.neighbor_list`` (side lengths ``[3]`` or
+      jax-md box matrix); any positive number in free space with
+      ``disable_cell_list=True``.
+    radii: ``[n]`` bubble radii; the list cutoff is ``2 max(R)``.
+    dr_threshold: neighbour-list skin (length); the list is rebuilt when a
+      bubble has moved more than half of it.
+    neighbor_kwargs: passed to ``partition.neighbor_list`` (e.g.
+      ``capacity_multiplier``, ``disable_cell_list``).
+  Returns:
+    ``(neighbor_fn, energy_fn)`` with ``energy_fn(R, neighbor, **kwargs)``.
+  """
+  _check(radii, k, alpha)
+  radii = jnp.asarray(radii, dtype=float)
+  neighbor_kwargs.setdefault('format', partition.OrderedSparse)
+  neighbor_fn = partition.neighbor_list(displacement, box, 2. * jnp.max(radii),
+                                        dr_threshold, **neighbor_kwargs)
+  pair_energy = smap.pair_neighbor_list(
+      durian_pair, jmd_space.canonicalize_displacement_or_metric(displacement), sigma=(jnp.add, radii), k=k, alpha=alpha,
+      ignore_unused_parameters=True)
+  wall_energy = _wall_energy(radii, walls, k, alpha)
+
+  def energy_fn(R, neighbor, **kwargs):
+    return pair_energy(R, neighbor, **kwargs) + wall_energy(R)
+  return neighbor_fn, energy_fn

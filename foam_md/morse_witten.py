@@ -1,0 +1,408 @@
+"""The Morse-Witten model: weakly deformed bubbles with many-body contacts.
+
+Every contact ``c`` (bubble pair or bubble-wall) carries one compressive force
+``f_c >= 0``, shared by both bodies. Bubble ``i``'s facet at contact ``c`` moves
+by (see ``shared/physics.md``)
+
+    x_ic = (f_c / 24 pi) [5 + 6 ln(f_c / (8 pi R_i))] - sum_{c' != c} G(theta_cc') f_c',
+
+and the facets close the gap: ``x_ic + x_jc = -delta_c`` (wall: ``x_ic = -delta_c``).
+
+The coupled solve (all contacts of the foam at once). With
+``psi(f; R) = (f^2 / 8 pi) [ln(8 pi R / f) - 1/3]`` the contact equations are the
+stationarity conditions of the convex function
+
+    Phi(f) = sum_i [sum_{c in i} psi(f_c; R_i) + 1/2 sum_{c != c' in i} G_cc' f_c f_c'] - sum_c f_c delta_c,
+
+``dPhi/df_c = -(x_ic + x_jc + delta_c)``, so the forces are ``argmin_{f >= 0} Phi``
+and ``f_c = 0`` with ``dPhi/df_c >= 0`` is a contact that has opened. We solve it
+with a projected Newton method (Bertsekas 1982): the Hessian ``diag(psi'') +
+G`` is sparse (blocks per bubble), so each Newton direction comes from
+preconditioned conjugate gradients (``jax.scipy.sparse.linalg.cg``, matrix-free);
+an Armijo search along the projected path keeps every iterate feasible. Newton
+converges quadratically, so the residual ``|x_ic + x_jc + delta_c|`` reaches
+1e-12 in float64 in a handful of iterations; the loop is a ``lax.while_loop``
+bounded by ``max_iterations``. We chose Newton over the fixed-point iteration of
+Hoehler & Cohen-Addad because the latter solves each bubble separately and needs
+damping to converge when contacts open and close.
+
+The energy is ``U = -min Phi = sum_i E_i`` (eq. 9 of the original study). By the
+envelope theorem ``dU/dr = -dPhi/dr`` at the optimal forces, so the energy
+function returns ``-Phi(stop_gradient(f*), r)``: ``jax.grad`` of it is the exact
+force, central ``f_c n_c`` plus the small non-central terms from ``dG/dtheta``.
+
+Validity. ``Phi`` is strictly convex only while ``psi'' > 0`` (``f < 8 pi R
+e^(-11/6) = 4.02 R``) and the coupling keeps the Hessian positive definite;
+past that (e.g. fcc below liquid fraction 0.151) no solution exists. The solver
+never returns NaN: it caps forces below the convexity bound and reports
+``valid = False`` when it hits the cap, meets negative curvature, runs out of
+iterations, has more candidate contacts on a bubble than ``max_contacts``, or a
+contact at the edge of the candidate margin carries force.
+"""
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.scipy.sparse.linalg import cg
+from jax_md import dataclasses, partition
+
+from foam_md import contacts as contacts_lib
+from foam_md.errors import FoamInputError
+from foam_md.walls import Wall, wall_arrays
+
+PI = np.pi
+# psi'' > 0 requires f < 8 pi R exp(-11/6); stay just below it
+CONVEXITY_LIMIT = 8. * PI * np.exp(-11. / 6.)
+ACCURATE_FORCE = 0.5
+
+
+def green(cos_theta):
+  """Green's function G of a bubble as a function of cos(theta) (any shape).
+
+  ``G = -(1/4pi) [1/2 + (4/3) c + c ln((1 - c)/2)]``; finite for c -> 1 (clamped).
+  """
+  c = jnp.clip(cos_theta, -1., 1.)
+  return -(0.5 + (4. / 3.) * c + c * jnp.log(jnp.maximum(1. - c, 1e-15) / 2.)) / (4. * PI)
+
+
+def _log_ratio(f, R):
+  # ln(8 pi R / f), finite at f = 0 (where every term using it is multiplied by f)
+  return jnp.log(8. * PI * R / jnp.maximum(f, 1e-300))
+
+
+def psi(f, R):
+  """Single-contact potential ``(f^2/8pi)(ln(8 pi R/f) - 1/3)``."""
+  return f ** 2 / (8. * PI) * (_log_ratio(f, R) - 1. / 3.)
+
+
+def dpsi(f, R):
+  """``dpsi/df = -x_self`` with ``x_self = (f/24pi)(5 + 6 ln(f / 8 pi R))``."""
+  return f / (4. * PI) * (_log_ratio(f, R) - 5. / 6.)
+
+
+def d2psi(f, R):
+  return (_log_ratio(f, R) - 11. / 6.) / (4. * PI)
+
+
+def single_contact_displacement(f, R=1.0):
+  """Facet displacement of a bubble with one contact: ``(f/4pi)(5/6 + ln(f/8piR))``
+  (with the 5/24pi self term, i.e. ``x_self``); physics.md result 1."""
+  return -dpsi(f, R)
+
+
+@dataclasses.dataclass
+class Slots:
+  """Contacts seen from each bubble (integer bookkeeping, no geometry).
+
+  Attributes:
+    contact: ``[n, k]`` contact index per slot (``c`` = empty slot).
+    valid: ``[n, k]`` whether the slot is used.
+    sign: ``[n, k]`` +1 where the bubble is the contact's ``i``, -1 where ``j``.
+    slot_i, slot_j: ``[c]`` the slot of each contact in the rows of ``i``, ``j``.
+    overflow: a bubble had more than ``k`` candidate contacts.
+  """
+  contact: jnp.ndarray
+  valid: jnp.ndarray
+  sign: jnp.ndarray
+  slot_i: jnp.ndarray
+  slot_j: jnp.ndarray
+  overflow: jnp.ndarray
+
+
+def build_slots(con: contacts_lib.Contacts, n: int, k: int) -> Slots:
+  """Assign every candidate contact a slot in the rows of its bubble(s)."""
+  c = con.i.shape[0]
+  pair = con.mask & ~con.is_wall
+  bubble = jnp.concatenate([jnp.where(con.mask, con.i, n), jnp.where(pair, con.j, n)])
+  which = jnp.concatenate([jnp.arange(c, dtype=jnp.int32)] * 2)
+  sign = jnp.concatenate([jnp.ones(c, jnp.int32), -jnp.ones(c, jnp.int32)])
+  order = jnp.argsort(bubble, stable=True)
+  key = bubble[order]
+  rank = jnp.arange(2 * c) - jnp.searchsorted(key, key, side='left')
+  overflow = jnp.any((rank >= k) & (key < n))
+  slot = jnp.zeros(2 * c, jnp.int32).at[order].set(rank.astype(jnp.int32))
+  rows = jnp.where(key < n, key, n + 1)  # n + 1 is out of range: dropped
+  table = jnp.full((n, k), c, jnp.int32).at[rows, rank].set(which[order], mode='drop')
+  signs = jnp.zeros((n, k), jnp.int32).at[rows, rank].set(sign[order], mode='drop')
+  slot = jnp.minimum(slot, k - 1)
+  return Slots(table, table < c, signs, slot[:c], slot[c:], overflow)
+
+
+def slot_directions(con: contacts_lib.Contacts, slots: Slots):
+  """``[n, k, 3]`` unit vectors from each bubble's centre to its contacts
+  (a differentiable gather from the contact directions)."""
+  idx = jnp.minimum(slots.contact, con.i.shape[0] - 1)
+  return con.direction[idx] * slots.sign[..., None].astype(con.direction.dtype)
+
+
+@dataclasses.dataclass
+class Solution:
+  """Result of the coupled contact-force solve.
+
+  Attributes:
+    contacts: the candidate contacts (``[c]`` arrays).
+    force: ``[c]`` contact forces f_c (0 for open or non-candidate contacts).
+    x_i, x_j: ``[c]`` facet displacements of the two bodies (``x_j`` = 0 for walls).
+    residual: ``[c]`` projected gradient; ``|x_i + x_j + delta|`` where f > 0.
+    bubble_energy: ``[n]`` E_i, eq. 9 of the original study.
+    max_residual: largest ``|residual|``.
+    iterations: Newton iterations used.
+    converged: ``max_residual <= tol``.
+    at_limit: some force reached the convexity cap (model past its validity).
+    negative_curvature: the Hessian was not positive definite on some step.
+    overflow: more candidate contacts on a bubble than slots.
+    edge_force: a candidate at the edge of the margin carries force.
+    valid: none of the above failures.
+  """
+  contacts: contacts_lib.Contacts
+  force: jnp.ndarray
+  x_i: jnp.ndarray
+  x_j: jnp.ndarray
+  residual: jnp.ndarray
+  bubble_energy: jnp.ndarray
+  max_residual: jnp.ndarray
+  iterations: jnp.ndarray
+  converged: jnp.ndarray
+  at_limit: jnp.ndarray
+  negative_curvature: jnp.ndarray
+  overflow: jnp.ndarray
+  edge_force: jnp.ndarray
+  valid: jnp.ndarray
+
+
+class _Problem:
+  """Phi, its gradient and Hessian products for fixed contact geometry."""
+
+  def __init__(self, con, slots, radii):
+    self.con, self.slots = con, slots
+    self.pair = con.mask & ~con.is_wall
+    self.R_i = radii[con.i]
+    self.R_j = jnp.where(self.pair, radii[con.j], 1.)
+    direction = slot_directions(con, slots)
+    cos = jnp.einsum('nkd,nld->nkl', direction, direction)
+    k = slots.contact.shape[1]
+    use = slots.valid[:, :, None] & slots.valid[:, None, :] & ~jnp.eye(k, dtype=bool)
+    self.G = jnp.where(use, green(cos), 0.)
+    self.f_cap = CONVEXITY_LIMIT * (1. - 1e-6) * jnp.minimum(self.R_i, self.R_j)
+
+  def coupling(self, f):
+    """``[n, k]``: sum over the bubble's other contacts of G f."""
+    f_pad = jnp.concatenate([f, jnp.zeros(1, f.dtype)])
+    return jnp.einsum('nkl,nl->nk', self.G, f_pad[self.slots.contact])
+
+  def _gather(self, per_slot):
+    s = self.slots
+    own = per_slot[self.con.i, s.slot_i]
+    other = jnp.where(self.pair, per_slot[jnp.where(self.pair, self.con.j, 0), s.slot_j], 0.)
+    return own, other
+
+  def displacements(self, f):
+    """Facet displacements ``(x_i, x_j)`` ``[c]`` for forces ``f``."""
+    own, other = self._gather(self.coupling(f))
+    x_i = -dpsi(f, self.R_i) - own
+    x_j = jnp.where(self.pair, -dpsi(f, self.R_j) - other, 0.)
+    return x_i, x_j
+
+  def grad(self, f):
+    x_i, x_j = self.displacements(f)
+    return jnp.where(self.con.mask, -(x_i + x_j + self.con.overlap), 0.)
+
+  def diag(self, f):
+    return d2psi(f, self.R_i) + jnp.where(self.pair, d2psi(f, self.R_j), 0.)
+
+  def hvp(self, f_diag, v):
+    own, other = self._gather(self.coupling(v))
+    return f_diag * v + own + other
+
+  def value(self, f, overlap=None):
+    overlap = self.con.overlap if overlap is None else overlap
+    per_contact = psi(f, self.R_i) + jnp.where(self.pair, psi(f, self.R_j), 0.) - f * overlap
+    f_pad = jnp.concatenate([f, jnp.zeros(1, f.dtype)])[self.slots.contact]
+    coupling = 0.5 * jnp.einsum('nk,nkl,nl->', f_pad, self.G, f_pad)
+    return jnp.sum(jnp.where(self.con.mask, per_contact, 0.)) + coupling
+
+  def bubble_energy(self, f, n):
+    """E_i per bubble, ``[n]``."""
+    def self_term(R):
+      return f ** 2 / (8. * PI) * (_log_ratio(f, R) - 4. / 3.)
+    e = jnp.zeros(n, f.dtype).at[self.con.i].add(jnp.where(self.con.mask, self_term(self.R_i), 0.))
+    e = e.at[jnp.where(self.pair, self.con.j, 0)].add(jnp.where(self.pair, self_term(self.R_j), 0.))
+    f_pad = jnp.concatenate([f, jnp.zeros(1, f.dtype)])[self.slots.contact]
+    return e + 0.5 * jnp.einsum('nk,nkl,nl->n', f_pad, self.G, f_pad)
+
+  def initial_guess(self):
+    # two-bubble single-contact law with half the overlap on each side
+    delta = jnp.maximum(self.con.overlap, 0.)
+    R = jnp.minimum(self.R_i, self.R_j)
+    f = delta
+    for _ in range(4):
+      f = 2. * PI * delta / jnp.maximum(_log_ratio(f, R) - 5. / 6., 1.)
+    return jnp.where(self.con.mask, jnp.minimum(f, 0.5 * self.f_cap), 0.)
+
+
+def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
+  mask, cap = problem.con.mask, problem.f_cap
+  eps = jnp.finfo(f0.dtype).eps
+
+  def projected_residual(f, g):
+    return jnp.where(mask, f - jnp.clip(f - g, 0., cap), 0.)
+
+  def cond(state):
+    f, g, it, neg = state
+    return (jnp.max(jnp.abs(projected_residual(f, g))) > tol) & (it < max_iterations)
+
+  def body(state):
+    f, g, it, neg = state
+    # free variables: positive forces, or zero forces that want to grow;
+    # forces at the cap that want to grow stay there
+    free = mask & ((f > 0) | (g < 0)) & ~((f >= cap) & (g < 0))
+    h_diag = jnp.where(free, problem.diag(f), 1.)
+
+    def matvec(v):
+      return jnp.where(free, problem.hvp(h_diag, jnp.where(free, v, 0.)), v)
+    rhs = jnp.where(free, -g, 0.)
+    d, _ = cg(matvec, rhs, M=lambda v: v / h_diag, tol=1e-14, maxiter=cg_iterations)
+    curvature = jnp.vdot(d, matvec(d))
+    bad = ~(curvature > 0) | ~jnp.all(jnp.isfinite(d)) | ~(jnp.vdot(g, d) < 0)
+    d = jnp.where(bad, rhs / h_diag, d)
+    phi0 = problem.value(f)
+    slack = 10. * eps * (jnp.abs(phi0) + 1.)
+
+    def ls_cond(ls):
+      t, f_new, accepted, k = ls
+      return ~accepted & (k < 60)
+
+    def ls_body(ls):
+      t, _, _, k = ls
+      f_new = jnp.where(mask, jnp.clip(f + t * d, 0., cap), 0.)
+      ok = problem.value(f_new) <= phi0 + 1e-4 * jnp.vdot(g, f_new - f) + slack
+      return t * 0.5, f_new, ok, k + 1
+    _, f_new, _, _ = lax.while_loop(ls_cond, ls_body, (jnp.ones((), f.dtype), f, False, 0))
+    return f_new, problem.grad(f_new), it + 1, neg | bad & (curvature <= 0)
+
+  state = (f0, problem.grad(f0), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+  f, g, it, neg = lax.while_loop(cond, body, state)
+  return f, projected_residual(f, g), it, neg
+
+
+def _check_radii(radii):
+  radii = np.asarray(radii, dtype=float)
+  if radii.ndim != 1 or np.any(~np.isfinite(radii)) or np.any(radii <= 0):
+    bad = np.flatnonzero(~np.isfinite(radii) | (radii <= 0))
+    raise FoamInputError(f'bubble {int(bad[0])} has radius {radii[bad[0]]}: radii must be positive')
+
+
+def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
+          cg_iterations, pairs_fn):
+  """Shared core: ``solve_fn(R, neighbor, **kw) -> Solution``, ``energy_fn``."""
+  _check_radii(radii)
+  radii = jnp.asarray(radii, dtype=float)
+  n = radii.shape[0]
+  normals, offsets = wall_arrays(walls)
+  if tol is None:
+    tol = 1e-12 if radii.dtype == jnp.float64 else 1e-5
+
+  def geometry(R, neighbor, **kwargs):
+    i, j = pairs_fn(neighbor)
+    con = contacts_lib.pair_contacts(displacement, R, radii, i, j, **kwargs)
+    edge = margin * 0.5 * (radii[con.i] + radii[con.j])
+    con = dataclasses.replace(con, mask=con.mask & (con.overlap > -edge))
+    if normals.shape[0]:
+      wall = contacts_lib.wall_contacts(R, radii, normals, offsets, margin=0.)
+      wall = dataclasses.replace(wall, mask=wall.overlap > -margin * radii[wall.i])
+      con = contacts_lib.concatenate(con, wall)
+    return con
+
+  def solve_geometry(con, f_init):
+    slots = build_slots(con, n, max_contacts)
+    problem = _Problem(con, slots, radii)
+    f0 = problem.initial_guess() if f_init is None else jnp.where(
+        con.mask, jnp.clip(f_init, 0., problem.f_cap), 0.)
+    f, residual, it, neg = _solve(problem, f0, tol, max_iterations, cg_iterations)
+    return problem, slots, f, residual, it, neg
+
+  def solve_fn(R, neighbor=None, f_init=None, **kwargs) -> Solution:
+    con = geometry(R, neighbor, **kwargs)
+    problem, slots, f, residual, it, neg = solve_geometry(con, f_init)
+    x_i, x_j = problem.displacements(f)
+    max_residual = jnp.max(jnp.abs(residual))
+    converged = max_residual <= tol
+    at_limit = jnp.any(con.mask & (f >= problem.f_cap * (1. - 1e-9)))
+    edge_width = jnp.where(con.is_wall, margin * problem.R_i,
+                           margin * 0.5 * (problem.R_i + problem.R_j))
+    edge_force = jnp.any(con.mask & (f > 0) & (con.overlap < -0.9 * edge_width))
+    valid = converged & ~at_limit & ~neg & ~slots.overflow & ~edge_force
+    return Solution(con, f, x_i, x_j, residual, problem.bubble_energy(f, n),
+                    max_residual, it, converged, at_limit, neg, slots.overflow,
+                    edge_force, valid)
+
+  def energy_fn(R, neighbor=None, f_init=None, **kwargs):
+    con = geometry(R, neighbor, **kwargs)
+    fixed = jax.lax.stop_gradient(con)
+    _, slots, f, _, _, _ = solve_geometry(fixed, f_init)
+    # envelope theorem: differentiate Phi at the fixed optimal forces
+    return -_Problem(con, slots, radii).value(jax.lax.stop_gradient(f))
+
+  return solve_fn, energy_fn
+
+
+def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (),
+                 margin: float = 0.1, max_contacts: Optional[int] = None,
+                 tol: Optional[float] = None, max_iterations: int = 50,
+                 cg_iterations: int = 200):
+  """Morse-Witten energy over all pairs (small systems, no neighbour list).
+
+  Args:
+    displacement: jax-md displacement function.
+    radii: ``[n]`` bubble radii.
+    walls: planar walls, each a contact candidate of every bubble.
+    margin: pairs count as candidate contacts while their gap is below
+      ``margin`` (R_i + R_j)/2 (walls: ``margin R_i``), so that bulging
+      bubbles can touch neighbours their spheres do not reach.
+    max_contacts: slots per bubble (default: all ``n - 1`` partners + walls).
+    tol: residual tolerance (1e-12 in float64, 1e-5 in float32).
+    max_iterations: bound on Newton iterations; cg_iterations: on CG per step.
+  Returns:
+    ``(energy_fn, solve_fn)``: ``energy_fn(R, f_init=None, **kwargs)`` is
+    sum_i E_i (gamma R0^2); ``solve_fn(R, f_init=None, **kwargs)`` returns the
+    :class:`Solution` with every contact force, displacement and validity flag.
+  """
+  n = len(np.asarray(radii))
+  i, j = contacts_lib.all_pairs(n)
+  k = max_contacts or max(n - 1 + len(walls), 1)
+  solve_fn, energy_fn = _make(displacement, radii, walls, margin, k, tol,
+                              max_iterations, cg_iterations, lambda _: (i, j))
+
+  def energy(R, f_init=None, **kwargs):
+    return energy_fn(R, None, f_init=f_init, **kwargs)
+
+  def solve(R, f_init=None, **kwargs):
+    return solve_fn(R, None, f_init=f_init, **kwargs)
+  return energy, solve
+
+
+def morse_witten_neighbor_list(displacement: Callable, box, radii,
+                               walls: Sequence[Wall] = (), margin: float = 0.1,
+                               max_contacts: int = 24, tol: Optional[float] = None,
+                               max_iterations: int = 50, cg_iterations: int = 200,
+                               dr_threshold: float = 0.2, **neighbor_kwargs):
+  """Morse-Witten energy on a jax-md ``OrderedSparse`` neighbour list.
+
+  Arguments as :func:`morse_witten`; ``box``, ``dr_threshold`` and
+  ``neighbor_kwargs`` go to ``jax_md.partition.neighbor_list`` with the cutoff
+  ``(2 + margin) max(R)``.
+  Returns:
+    ``(neighbor_fn, energy_fn, solve_fn)`` with ``energy_fn(R, neighbor, ...)``
+    and ``solve_fn(R, neighbor, ...)``.
+  """
+  _check_radii(radii)
+  r_max = float(np.max(radii))
+  neighbor_kwargs.setdefault('format', partition.OrderedSparse)
+  neighbor_fn = partition.neighbor_list(displacement, box, (2. + margin) * r_max,
+                                        dr_threshold, **neighbor_kwargs)
+  solve_fn, energy_fn = _make(displacement, radii, walls, margin, max_contacts, tol,
+                              max_iterations, cg_iterations,
+                              contacts_lib.neighbor_pairs)
+  return neighbor_fn, energy_fn, solve_fn

@@ -1,0 +1,59 @@
+"""Planar walls: flat, rigid boundaries that bubbles press against.
+
+A wall is the plane ``n . x = offset`` with unit normal ``n`` pointing into the
+allowed region. Bubble ``i`` at distance ``s_i = n . r_i - offset`` from the
+plane has the overlap ``delta_iw = R_i - s_i``; the interaction models treat
+the wall as a contact like any other (Durian: a spring; Morse-Witten: a facet
+with ``x_iw = -delta_iw``). Walls act in real coordinates and are not wrapped
+by periodic boundaries.
+"""
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import jax.numpy as jnp
+
+from foam_md.errors import FoamInputError
+
+
+@dataclass(frozen=True)
+class Wall:
+  """A planar wall. ``normal`` ``[3]`` (normalised on creation) points into the
+  allowed region; the plane is ``normal . x = offset`` (length units R0)."""
+  normal: tuple
+  offset: float = 0.0
+
+  def __post_init__(self):
+    n = np.asarray(self.normal, dtype=np.float64)
+    if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0:
+      raise FoamInputError(f'wall normal must be a non-zero 3-vector, got {self.normal}')
+    if not np.isfinite(self.offset):
+      raise FoamInputError(f'wall offset must be finite, got {self.offset}')
+    object.__setattr__(self, 'normal', tuple(n / np.linalg.norm(n)))
+    object.__setattr__(self, 'offset', float(self.offset))
+
+
+def wall_arrays(walls: Sequence[Wall]):
+  """Normals ``[w, 3]`` and offsets ``[w]`` as jax arrays (``w`` may be 0)."""
+  normals = np.array([w.normal for w in walls], dtype=np.float64).reshape(-1, 3)
+  offsets = np.array([w.offset for w in walls], dtype=np.float64)
+  return jnp.asarray(normals), jnp.asarray(offsets)
+
+
+def wall_distances(R, normals, offsets):
+  """Signed distances ``[n, w]`` of bubble centres from each wall plane."""
+  return R @ normals.T - offsets[None, :]
+
+
+def check_inside(positions, radii, walls: Sequence[Wall]) -> None:
+  """Raise if any bubble centre lies outside a wall (behind its plane)."""
+  if not walls:
+    return
+  normals, offsets = wall_arrays(walls)
+  s = np.asarray(wall_distances(jnp.asarray(positions), normals, offsets))
+  bad = np.argwhere(s <= 0)
+  if bad.size:
+    i, w = bad[0]
+    raise FoamInputError(
+        f'bubble {i} starts outside wall {w} (centre {s[i, w]:.4g} behind the plane '
+        f'normal={list(walls[w].normal)}, offset={walls[w].offset})')
