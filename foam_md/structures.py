@@ -60,9 +60,13 @@ def _positive_scalar(value, name):
   return value
 
 
-def _positive_int(value, name):
+def _is_positive_int(value):
   # bool is an Integral; a True repeat or shell count is a mistake, not 1.
-  if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
+  return isinstance(value, Integral) and not isinstance(value, bool) and value >= 1
+
+
+def _positive_int(value, name):
+  if not _is_positive_int(value):
     raise FoamInputError(f'{name} must be a positive integer, got {value!r}')
   return int(value)
 
@@ -80,20 +84,13 @@ def _check_repeat(repeat):
   except TypeError as error:
     raise FoamInputError(
         f'repeat must be three positive integers, got {repeat!r}') from error
-  if len(repeat) != 3 or not all(
-      isinstance(m, Integral) and not isinstance(m, bool) and m >= 1
-      for m in repeat):
+  if len(repeat) != 3 or not all(_is_positive_int(m) for m in repeat):
     raise FoamInputError(f'repeat must be three positive integers, got {repeat!r}')
   return tuple(int(m) for m in repeat)
 
 
-def _check_bubbles(positions, radii):
-  """Validated float64 copies: positions [n, 3] finite, radii [n] > 0."""
-  positions = np.array(positions, dtype=np.float64)
-  if positions.ndim != 2 or positions.shape[1] != 3:
-    raise FoamInputError(
-        f'positions must have shape [n, 3], got {list(positions.shape)}')
-  n = positions.shape[0]
+def _check_radii(radii, n):
+  """Validated float64 copy of radii [n] > 0; a scalar is used for all n."""
   radii = np.asarray(radii, dtype=np.float64)
   if radii.ndim == 0:
     radii = np.full(n, float(radii))
@@ -103,17 +100,25 @@ def _check_bubbles(positions, radii):
         f'got {list(radii.shape)}')
   else:
     radii = radii.copy()
-  bad_position = np.flatnonzero(~np.all(np.isfinite(positions), axis=1))
-  if bad_position.size:
-    i = bad_position[0]
+  bad = np.flatnonzero(~(np.isfinite(radii) & (radii > 0.0)))
+  if bad.size:
     raise FoamInputError(
-        f'bubble {i} has a non-finite position {positions[i].tolist()}')
-  bad_radius = np.flatnonzero(~(np.isfinite(radii) & (radii > 0.0)))
-  if bad_radius.size:
-    i = bad_radius[0]
+        f'bubble {bad[0]} has radius {radii[bad[0]]}; '
+        'radii must be positive and finite')
+  return radii
+
+
+def _check_bubbles(positions, radii):
+  """Validated float64 copies: positions [n, 3] finite, radii [n] > 0."""
+  positions = np.array(positions, dtype=np.float64)
+  if positions.ndim != 2 or positions.shape[1] != 3:
     raise FoamInputError(
-        f'bubble {i} has radius {radii[i]}; radii must be positive and finite')
-  return positions, radii
+        f'positions must have shape [n, 3], got {list(positions.shape)}')
+  bad = np.flatnonzero(~np.all(np.isfinite(positions), axis=1))
+  if bad.size:
+    raise FoamInputError(
+        f'bubble {bad[0]} has a non-finite position {positions[bad[0]].tolist()}')
+  return positions, _check_radii(radii, len(positions))
 
 
 def _box_matrix(box):
@@ -147,7 +152,9 @@ def nn_distance(liquid_fraction, radius=1.0):
 
 
 def liquid_fraction_of_crystal(d, radius=1.0):
-  """Liquid fraction of a monodisperse fcc or ideal hcp crystal; inverse of ``nn_distance``.
+  """Liquid fraction of a monodisperse fcc or ideal hcp crystal.
+
+  The inverse of ``nn_distance``.
 
   Args:
     d: nearest-neighbour centre distance (units of R0).
@@ -331,7 +338,8 @@ def bubble_pair(separation=2.0, radius=1.0, axis=(1, 0, 0)):
   axis = np.asarray(axis, dtype=np.float64)
   norm = np.linalg.norm(axis) if axis.shape == (3,) else 0.0
   if not np.isfinite(norm) or norm == 0.0:
-    raise FoamInputError(f'axis must be a finite non-zero [3] vector, got {axis.tolist()}')
+    raise FoamInputError(
+        f'axis must be a finite non-zero [3] vector, got {axis.tolist()}')
   half = 0.5 * separation * axis / norm
   return from_arrays(np.stack([-half, half]), radius)
 
@@ -513,7 +521,6 @@ def liquid_fraction(radii, box):
   """
   if box is None:
     raise FoamInputError('liquid fraction needs a periodic box, got box=None')
-  radii = np.atleast_1d(np.asarray(radii, dtype=np.float64))
-  _, radii = _check_bubbles(np.zeros((len(radii), 3)), radii)
+  radii = _check_radii(radii, np.size(radii))
   volume = abs(np.linalg.det(_box_matrix(box)))
   return float(1.0 - np.sum(4.0 / 3.0 * np.pi * radii**3) / volume)
