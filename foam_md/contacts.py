@@ -65,8 +65,8 @@ def pair_contacts(displacement: Callable, R, radii, i, j, valid=None, margin=0.,
     R: ``[n, 3]`` positions. radii: ``[n]``.
     i, j: ``[p]`` pair indices (``j == n`` marks neighbour-list padding).
     valid: optional ``[p]`` mask of pairs that exist.
-    margin: pairs whose spheres are further apart than ``margin`` (overlap
-      below ``-margin``) are not candidates.
+    margin: pairs whose gap exceeds ``margin (R_i + R_j) / 2`` (overlap below
+      minus that) are not candidates.
   """
   n = R.shape[0]
   pad = j >= n
@@ -76,7 +76,7 @@ def pair_contacts(displacement: Callable, R, radii, i, j, valid=None, margin=0.,
   dR = jmd_space.map_bond(lambda a, b: displacement(a, b, **kwargs))(R[j_safe], R[i_safe])
   d, unit = _safe_unit(dR)
   overlap = radii[i_safe] + radii[j_safe] - d
-  mask = (~pad) & (i < n) & (overlap > -margin)
+  mask = (~pad) & (i < n) & (overlap > -margin * 0.5 * (radii[i_safe] + radii[j_safe]))
   if valid is not None:
     mask = mask & valid
   minus = -jnp.ones_like(i)
@@ -84,7 +84,8 @@ def pair_contacts(displacement: Callable, R, radii, i, j, valid=None, margin=0.,
 
 
 def wall_contacts(R, radii, normals, offsets, margin=0.) -> Contacts:
-  """Contacts of every bubble with every wall, ``[n * w]`` entries (bubble-major)."""
+  """Contacts of every bubble with every wall, ``[n * w]`` entries (bubble-major);
+  candidates while the gap is below ``margin R_i``."""
   n, w = R.shape[0], normals.shape[0]
   s = wall_distances(R, normals, offsets)
   i = jnp.repeat(jnp.arange(n, dtype=jnp.int32), w)
@@ -92,7 +93,7 @@ def wall_contacts(R, radii, normals, offsets, margin=0.) -> Contacts:
   overlap = (radii[:, None] - s).reshape(-1)
   direction = jnp.broadcast_to(-normals[None], (n, w, 3)).reshape(-1, 3)
   return Contacts(i, -jnp.ones_like(i), wall, direction, s.reshape(-1), overlap,
-                  overlap > -margin)
+                  overlap > -margin * radii[i])
 
 
 def concatenate(a: Contacts, b: Contacts) -> Contacts:

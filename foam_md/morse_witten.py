@@ -306,13 +306,10 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
 
   def geometry(R, neighbor, **kwargs):
     i, j = pairs_fn(neighbor)
-    con = contacts_lib.pair_contacts(displacement, R, radii, i, j, **kwargs)
-    edge = margin * 0.5 * (radii[con.i] + radii[con.j])
-    con = dataclasses.replace(con, mask=con.mask & (con.overlap > -edge))
+    con = contacts_lib.pair_contacts(displacement, R, radii, i, j, margin=margin, **kwargs)
     if normals.shape[0]:
-      wall = contacts_lib.wall_contacts(R, radii, normals, offsets, margin=0.)
-      wall = dataclasses.replace(wall, mask=wall.overlap > -margin * radii[wall.i])
-      con = contacts_lib.concatenate(con, wall)
+      con = contacts_lib.concatenate(
+          con, contacts_lib.wall_contacts(R, radii, normals, offsets, margin=margin))
     return con
 
   def solve_geometry(con, f_init):
