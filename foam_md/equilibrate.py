@@ -1,0 +1,252 @@
+"""Equilibration: move the free bubbles until the net forces vanish.
+
+Three methods, each a jax-md style ``(init_fn, apply_fn)`` pair:
+
+- ``fire`` (default): jax-md's FIRE (``jax_md.minimize.fire_descent``).
+- ``descent``: the original study's steepest descent. All bubbles move at once
+  (simultaneous update: sequential updates rippled through symmetric
+  structures) by ``step * F_i``, the displacement capped at ``0.1 R_i``.
+- ``overdamped``: overdamped dynamics ``dr/dt = F / gamma`` at zero temperature,
+  jax-md's ``simulate.brownian`` with ``kT = 0``.
+
+The run is converged when the largest net force on a free bubble is below
+``force_tol``. Steps run in jitted chunks (``lax.while_loop``) that stop early
+on convergence; between chunks the host records the history, evaluates the
+energy (only there, to save work), calls ``on_chunk`` (e.g. to write a
+trajectory frame) and advances a progress bar. With a neighbour list the list
+is updated every step; when its buffer overflows, the chunk is redone from the
+last good state with a re-allocated list, so an overflow is never silent.
+"""
+import sys
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax_md import dataclasses, minimize, simulate
+
+from foam_md.errors import FoamInputError
+
+METHODS = ('fire', 'descent', 'overdamped')
+
+
+@dataclasses.dataclass
+class DescentState:
+  """State of the descent and overdamped methods: positions ``[n, 3]`` and the
+  masked net forces ``[n, 3]`` at them."""
+  position: jnp.ndarray
+  force: jnp.ndarray
+
+
+@dataclass(frozen=True)
+class History:
+  """Per-step record (numpy arrays of equal length ``[steps]``).
+
+  ``max_force`` and ``mean_force`` are the largest and mean net force on a free
+  bubble after the step; ``energy`` is NaN except at the logged steps."""
+  step: np.ndarray
+  max_force: np.ndarray
+  mean_force: np.ndarray
+  energy: np.ndarray
+
+
+@dataclass(frozen=True)
+class Result:
+  """Outcome of :func:`equilibrate`. ``position`` ``[n, 3]``; ``steps`` taken;
+  ``max_force`` at the end; ``energy`` at the end; ``neighbor`` the final
+  neighbour list (or None); ``reallocations`` of the neighbour list."""
+  position: jnp.ndarray
+  converged: bool
+  steps: int
+  max_force: float
+  energy: float
+  history: History
+  neighbor: object
+  reallocations: int
+
+
+def masked_force_fn(energy_fn: Callable, free) -> Callable:
+  """``force_fn(R, **kwargs) = -grad energy`` with fixed bubbles' rows zeroed."""
+  free = jnp.asarray(free)[:, None]
+  grad = jax.grad(energy_fn)
+
+  def force_fn(R, **kwargs):
+    return jnp.where(free, -grad(R, **kwargs), 0.)
+  return force_fn
+
+
+def descent(force_fn: Callable, shift_fn: Callable, radii, step: float = 0.1,
+            max_move: float = 0.1):
+  """The original study's simultaneous steepest descent: each bubble moves by
+  ``step F_i``, at most ``max_move R_i`` (the study's cap is 0.1 R)."""
+  cap = max_move * jnp.asarray(radii)[:, None]
+
+  def init_fn(R, **kwargs):
+    return DescentState(R, force_fn(R, **kwargs))
+
+  def apply_fn(state, **kwargs):
+    F = state.force
+    norm = jnp.linalg.norm(F, axis=1, keepdims=True)
+    move = step * F * jnp.minimum(1., cap / jnp.maximum(step * norm, 1e-300))
+    R = shift_fn(state.position, move)
+    return DescentState(R, force_fn(R, **kwargs))
+  return init_fn, apply_fn
+
+
+def overdamped(force_fn: Callable, shift_fn: Callable, dt: float = 0.1,
+               gamma: float = 1.0):
+  """Zero-temperature overdamped dynamics via ``jax_md.simulate.brownian``."""
+  init, apply = simulate.brownian(force_fn, shift_fn, dt, kT=0., gamma=gamma)
+  key = jax.random.PRNGKey(0)
+
+  def init_fn(R, **kwargs):
+    s = init(key, R)
+    return DescentState(s.position, force_fn(s.position, **kwargs)), s
+
+  def apply_fn(states, **kwargs):
+    _, s = states
+    s = apply(s, **kwargs)
+    return DescentState(s.position, force_fn(s.position, **kwargs)), s
+  return init_fn, apply_fn
+
+
+def minimizer(method: str, force_fn: Callable, shift_fn: Callable, radii,
+              dt: Optional[float] = None, step: Optional[float] = None):
+  """``(init_fn, apply_fn, observe)`` for a method name; ``observe(state)``
+  returns ``(position, force)``."""
+  if method == 'fire':
+    init_fn, apply_fn = minimize.fire_descent(force_fn, shift_fn,
+                                              dt_start=dt or 0.1, dt_max=4 * (dt or 0.1))
+    return init_fn, apply_fn, lambda s: (s.position, s.force)
+  if method == 'descent':
+    init_fn, apply_fn = descent(force_fn, shift_fn, radii, step=step or 0.1)
+    return init_fn, apply_fn, lambda s: (s.position, s.force)
+  if method == 'overdamped':
+    init_fn, apply_fn = overdamped(force_fn, shift_fn, dt=dt or 0.1)
+    return init_fn, apply_fn, lambda s: (s[0].position, s[0].force)
+  raise FoamInputError(f"unknown equilibration method {method!r}; use one of {', '.join(METHODS)}")
+
+
+def _progress(total, enabled):
+  if enabled is None:
+    enabled = sys.stderr.isatty()
+  if not enabled:
+    return None
+  from tqdm import tqdm
+  return tqdm(total=total, unit='step', leave=False)
+
+
+def equilibrate(energy_fn: Callable, shift_fn: Callable, R, radii, free=None,
+                method: str = 'fire', force_tol: Optional[float] = None,
+                max_steps: int = 100_000, chunk: int = 500,
+                neighbor_fn=None, neighbor=None, dt: Optional[float] = None,
+                step: Optional[float] = None, on_chunk: Optional[Callable] = None,
+                progress: Optional[bool] = None, **energy_kwargs) -> Result:
+  """Minimise ``energy_fn`` over the free bubbles.
+
+  Args:
+    energy_fn: ``energy_fn(R, **kwargs)``, or ``energy_fn(R, neighbor,
+      **kwargs)`` when ``neighbor_fn`` is given.
+    shift_fn: jax-md shift function.
+    R: ``[n, 3]`` initial positions. radii: ``[n]``.
+    free: ``[n]`` bool, False for fixed bubbles (default all free).
+    method: ``'fire'``, ``'descent'`` or ``'overdamped'``.
+    force_tol: convergence threshold on the largest net force (default 1e-10
+      in float64, 1e-5 in float32).
+    max_steps: step budget; 0 evaluates the forces only.
+    chunk: steps per jitted chunk (and between ``on_chunk`` calls).
+    neighbor_fn, neighbor: jax-md neighbour list function and an allocated
+      list (allocated here from ``R`` if None).
+    dt: FIRE initial step / overdamped time step; step: descent step factor.
+    on_chunk: ``on_chunk(step, R, F, energy)`` after each chunk, host side.
+    progress: show a tqdm bar (default: when stderr is a terminal).
+  """
+  R = jnp.asarray(R)
+  n = R.shape[0]
+  free = jnp.ones(n, bool) if free is None else jnp.asarray(free, bool)
+  if force_tol is None:
+    force_tol = 1e-10 if R.dtype == jnp.float64 else 1e-5
+  if max_steps < 0:
+    raise FoamInputError(f'max_steps must be >= 0, got {max_steps}')
+  use_nbr = neighbor_fn is not None
+  if use_nbr and neighbor is None:
+    neighbor = neighbor_fn.allocate(R)
+
+  def energy(R, nbr):
+    return energy_fn(R, nbr, **energy_kwargs) if use_nbr else energy_fn(R, **energy_kwargs)
+
+  force_fn = masked_force_fn(lambda R, neighbor=None: energy(R, neighbor), free)
+  init_fn, apply_fn, observe = minimizer(method, force_fn, shift_fn, radii, dt, step)
+
+  def stats(F):
+    norm = jnp.linalg.norm(F, axis=1)
+    n_free = jnp.maximum(jnp.sum(free), 1)
+    return jnp.max(jnp.where(free, norm, 0.)), jnp.sum(jnp.where(free, norm, 0.)) / n_free
+
+  @jax.jit
+  def run_chunk(state, nbr, budget):
+    def cond(carry):
+      state, nbr, k, maxf, hist = carry
+      return (k < budget) & (maxf > force_tol) & ~nbr_overflow(nbr)
+
+    def body(carry):
+      state, nbr, k, _, hist = carry
+      state = apply_fn(state, neighbor=nbr)
+      position, F = observe(state)
+      if use_nbr:
+        nbr = nbr.update(position)
+      maxf, meanf = stats(F)
+      hist = hist.at[k].set(jnp.stack([maxf, meanf]))
+      return state, nbr, k + 1, maxf, hist
+
+    maxf0 = stats(observe(state)[1])[0]
+    hist = jnp.zeros((chunk, 2), R.dtype)
+    return lax.while_loop(cond, body, (state, nbr, 0, maxf0, hist))
+
+  def nbr_overflow(nbr):
+    return nbr.did_buffer_overflow if use_nbr else jnp.zeros((), bool)
+
+  init = jax.jit(lambda R, nbr: init_fn(R, neighbor=nbr))
+  energy_jit = jax.jit(energy)
+  state = init(R, neighbor)
+  position, F = observe(state)
+  max_force = float(stats(F)[0])
+  e = float(energy_jit(position, neighbor))
+  steps, reallocations = 0, 0
+  records = [np.array([[0, max_force, float(stats(F)[1]), e]])]
+  if on_chunk is not None:
+    on_chunk(0, position, F, e)
+  bar = _progress(max_steps, progress if max_steps > 10 * chunk else False)
+  while steps < max_steps and not max_force <= force_tol:
+    budget = min(chunk, max_steps - steps)
+    new_state, new_nbr, k, maxf, hist = run_chunk(state, neighbor, budget)
+    if use_nbr and bool(new_nbr.did_buffer_overflow):
+      # redo the chunk from the last good state with a bigger list
+      neighbor = neighbor_fn.allocate(observe(state)[0])
+      reallocations += 1
+      if reallocations > 20:
+        raise RuntimeError('neighbour list keeps overflowing; the structure is exploding')
+      continue
+    state, neighbor, k = new_state, new_nbr, int(k)
+    steps += k
+    max_force = float(maxf)
+    position, F = observe(state)
+    e = float(energy_jit(position, neighbor))
+    h = np.asarray(hist[:k])
+    rows = np.column_stack([np.arange(steps - k + 1, steps + 1), h,
+                            np.full(k, np.nan)])
+    rows[-1, 3] = e
+    records.append(rows)
+    if on_chunk is not None:
+      on_chunk(steps, position, F, e)
+    if bar is not None:
+      bar.update(k)
+      bar.set_postfix(max_force=f'{max_force:.2e}')
+  if bar is not None:
+    bar.close()
+  table = np.concatenate(records)
+  history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
+  return Result(observe(state)[0], bool(max_force <= force_tol), steps, max_force, e,
+                history, neighbor, reallocations)
