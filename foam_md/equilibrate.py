@@ -138,115 +138,148 @@ def _progress(total, enabled):
   return tqdm(total=total, unit='step', leave=False)
 
 
-def equilibrate(energy_fn: Callable, shift_fn: Callable, R, radii, free=None,
-                method: str = 'fire', force_tol: Optional[float] = None,
-                max_steps: int = 100_000, chunk: int = 500,
-                neighbor_fn=None, neighbor=None, dt: Optional[float] = None,
-                step: Optional[float] = None, on_chunk: Optional[Callable] = None,
-                progress: Optional[bool] = None, **energy_kwargs) -> Result:
-  """Minimise ``energy_fn`` over the free bubbles.
+class Equilibrator:
+  """Compiled minimiser for one energy, reusable across runs and parameters.
 
   Args:
     energy_fn: ``energy_fn(R, **kwargs)``, or ``energy_fn(R, neighbor,
       **kwargs)`` when ``neighbor_fn`` is given.
     shift_fn: jax-md shift function.
-    R: ``[n, 3]`` initial positions. radii: ``[n]``.
+    radii: ``[n]`` bubble radii.
     free: ``[n]`` bool, False for fixed bubbles (default all free).
     method: ``'fire'``, ``'descent'`` or ``'overdamped'``.
-    force_tol: convergence threshold on the largest net force (default 1e-10
-      in float64, 1e-5 in float32).
-    max_steps: step budget; 0 evaluates the forces only.
+    force_tol: convergence threshold on the largest net force on a free
+      bubble (default 1e-10 in float64, 1e-5 in float32).
     chunk: steps per jitted chunk (and between ``on_chunk`` calls).
-    neighbor_fn, neighbor: jax-md neighbour list function and an allocated
-      list (allocated here from ``R`` if None).
+    neighbor_fn: jax-md neighbour list function, or None for all pairs.
     dt: FIRE initial step / overdamped time step; step: descent step factor.
-    on_chunk: ``on_chunk(step, R, F, energy)`` after each chunk, host side.
-    progress: show a tqdm bar (default: when stderr is a terminal).
+
+  Keyword arguments of :meth:`run` beyond its own are traced energy
+  parameters (e.g. a cage's ``r0``): changing their values does not
+  recompile, so a parameter sweep compiles once.
   """
-  R = jnp.asarray(R)
-  n = R.shape[0]
-  free = jnp.ones(n, bool) if free is None else jnp.asarray(free, bool)
-  if force_tol is None:
-    force_tol = 1e-10 if R.dtype == jnp.float64 else 1e-5
-  if max_steps < 0:
-    raise FoamInputError(f'max_steps must be >= 0, got {max_steps}')
-  use_nbr = neighbor_fn is not None
-  if use_nbr and neighbor is None:
-    neighbor = neighbor_fn.allocate(R)
 
-  def energy(R, nbr):
-    return energy_fn(R, nbr, **energy_kwargs) if use_nbr else energy_fn(R, **energy_kwargs)
+  def __init__(self, energy_fn: Callable, shift_fn: Callable, radii, free=None,
+               method: str = 'fire', force_tol: Optional[float] = None,
+               chunk: int = 500, neighbor_fn=None, dt: Optional[float] = None,
+               step: Optional[float] = None):
+    radii = jnp.asarray(radii)
+    n = radii.shape[0]
+    free = jnp.ones(n, bool) if free is None else jnp.asarray(free, bool)
+    if force_tol is None:
+      force_tol = 1e-10 if radii.dtype == jnp.float64 else 1e-5
+    if chunk <= 0:
+      raise FoamInputError(f'chunk must be > 0, got {chunk}')
+    self.neighbor_fn, self.chunk, self.force_tol = neighbor_fn, chunk, force_tol
+    use_nbr = neighbor_fn is not None
 
-  force_fn = masked_force_fn(lambda R, neighbor=None: energy(R, neighbor), free)
-  init_fn, apply_fn, observe = minimizer(method, force_fn, shift_fn, radii, dt, step)
+    def energy(R, neighbor=None, **kwargs):
+      return energy_fn(R, neighbor, **kwargs) if use_nbr else energy_fn(R, **kwargs)
 
-  def stats(F):
-    norm = jnp.linalg.norm(F, axis=1)
-    n_free = jnp.maximum(jnp.sum(free), 1)
-    return jnp.max(jnp.where(free, norm, 0.)), jnp.sum(jnp.where(free, norm, 0.)) / n_free
+    force_fn = masked_force_fn(energy, free)
+    init_fn, apply_fn, observe = minimizer(method, force_fn, shift_fn, radii, dt, step)
+    self._observe = observe
 
-  @jax.jit
-  def run_chunk(state, nbr, budget):
-    def cond(carry):
-      state, nbr, k, maxf, hist = carry
-      return (k < budget) & (maxf > force_tol) & ~nbr_overflow(nbr)
+    def stats(F):
+      norm = jnp.linalg.norm(F, axis=1)
+      n_free = jnp.maximum(jnp.sum(free), 1)
+      return jnp.max(jnp.where(free, norm, 0.)), jnp.sum(jnp.where(free, norm, 0.)) / n_free
 
-    def body(carry):
-      state, nbr, k, _, hist = carry
-      state = apply_fn(state, neighbor=nbr)
-      position, F = observe(state)
-      if use_nbr:
-        nbr = nbr.update(position)
-      maxf, meanf = stats(F)
-      hist = hist.at[k].set(jnp.stack([maxf, meanf]))
-      return state, nbr, k + 1, maxf, hist
+    def overflow(nbr):
+      return nbr.did_buffer_overflow if use_nbr else jnp.zeros((), bool)
 
-    maxf0 = stats(observe(state)[1])[0]
-    hist = jnp.zeros((chunk, 2), R.dtype)
-    return lax.while_loop(cond, body, (state, nbr, 0, maxf0, hist))
+    def run_chunk(state, nbr, budget, kwargs):
+      def cond(carry):
+        state, nbr, k, maxf, hist = carry
+        return (k < budget) & (maxf > force_tol) & ~overflow(nbr)
 
-  def nbr_overflow(nbr):
-    return nbr.did_buffer_overflow if use_nbr else jnp.zeros((), bool)
+      def body(carry):
+        state, nbr, k, _, hist = carry
+        state = apply_fn(state, neighbor=nbr, **kwargs)
+        position, F = observe(state)
+        if use_nbr:
+          nbr = nbr.update(position)
+        maxf, meanf = stats(F)
+        hist = hist.at[k].set(jnp.stack([maxf, meanf]))
+        return state, nbr, k + 1, maxf, hist
 
-  init = jax.jit(lambda R, nbr: init_fn(R, neighbor=nbr))
-  energy_jit = jax.jit(energy)
-  state = init(R, neighbor)
-  position, F = observe(state)
-  max_force = float(stats(F)[0])
-  e = float(energy_jit(position, neighbor))
-  steps, reallocations = 0, 0
-  records = [np.array([[0, max_force, float(stats(F)[1]), e]])]
-  if on_chunk is not None:
-    on_chunk(0, position, F, e)
-  bar = _progress(max_steps, progress if max_steps > 10 * chunk else False)
-  while steps < max_steps and not max_force <= force_tol:
-    budget = min(chunk, max_steps - steps)
-    new_state, new_nbr, k, maxf, hist = run_chunk(state, neighbor, budget)
-    if use_nbr and bool(new_nbr.did_buffer_overflow):
-      # redo the chunk from the last good state with a bigger list
-      neighbor = neighbor_fn.allocate(observe(state)[0])
-      reallocations += 1
-      if reallocations > 20:
-        raise RuntimeError('neighbour list keeps overflowing; the structure is exploding')
-      continue
-    state, neighbor, k = new_state, new_nbr, int(k)
-    steps += k
-    max_force = float(maxf)
+      maxf0 = stats(observe(state)[1])[0]
+      hist = jnp.zeros((chunk, 2), radii.dtype)
+      return lax.while_loop(cond, body, (state, nbr, 0, maxf0, hist))
+
+    self._run_chunk = jax.jit(run_chunk)
+    self._init = jax.jit(lambda R, nbr, kwargs: init_fn(R, neighbor=nbr, **kwargs))
+    self._energy = jax.jit(lambda R, nbr, kwargs: energy(R, nbr, **kwargs))
+    self._stats = jax.jit(stats)
+
+  def run(self, R, max_steps: int = 100_000, neighbor=None,
+          on_chunk: Optional[Callable] = None, progress: Optional[bool] = None,
+          **energy_kwargs) -> Result:
+    """Equilibrate from positions ``R`` ``[n, 3]``.
+
+    Args:
+      max_steps: step budget; 0 evaluates the forces only.
+      neighbor: an allocated neighbour list (allocated from ``R`` if None).
+      on_chunk: ``on_chunk(step, R, F, energy)`` after each chunk, host side.
+      progress: show a tqdm bar (default: when stderr is a terminal).
+      energy_kwargs: traced parameters passed to the energy function.
+    """
+    if max_steps < 0:
+      raise FoamInputError(f'max_steps must be >= 0, got {max_steps}')
+    R = jnp.asarray(R)
+    kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
+    if self.neighbor_fn is not None and neighbor is None:
+      neighbor = self.neighbor_fn.allocate(R)
+    observe, chunk = self._observe, self.chunk
+    state = self._init(R, neighbor, kw)
     position, F = observe(state)
-    e = float(energy_jit(position, neighbor))
-    h = np.asarray(hist[:k])
-    rows = np.column_stack([np.arange(steps - k + 1, steps + 1), h,
-                            np.full(k, np.nan)])
-    rows[-1, 3] = e
-    records.append(rows)
+    max_force, mean_force = (float(x) for x in self._stats(F))
+    e = float(self._energy(position, neighbor, kw))
+    steps, reallocations = 0, 0
+    records = [np.array([[0, max_force, mean_force, e]])]
     if on_chunk is not None:
-      on_chunk(steps, position, F, e)
+      on_chunk(0, position, F, e)
+    bar = _progress(max_steps, progress if max_steps > 10 * chunk else False)
+    while steps < max_steps and not max_force <= self.force_tol:
+      budget = min(chunk, max_steps - steps)
+      new_state, new_nbr, k, maxf, hist = self._run_chunk(state, neighbor, budget, kw)
+      if self.neighbor_fn is not None and bool(new_nbr.did_buffer_overflow):
+        # redo the chunk from the last good state with a bigger list
+        neighbor = self.neighbor_fn.allocate(observe(state)[0])
+        reallocations += 1
+        if reallocations > 20:
+          raise RuntimeError('neighbour list keeps overflowing; the structure is exploding')
+        continue
+      state, neighbor, k = new_state, new_nbr, int(k)
+      steps += k
+      max_force = float(maxf)
+      position, F = observe(state)
+      e = float(self._energy(position, neighbor, kw))
+      rows = np.column_stack([np.arange(steps - k + 1, steps + 1), np.asarray(hist[:k]),
+                              np.full(k, np.nan)])
+      rows[-1, 3] = e
+      records.append(rows)
+      if on_chunk is not None:
+        on_chunk(steps, position, F, e)
+      if bar is not None:
+        bar.update(k)
+        bar.set_postfix(max_force=f'{max_force:.2e}')
     if bar is not None:
-      bar.update(k)
-      bar.set_postfix(max_force=f'{max_force:.2e}')
-  if bar is not None:
-    bar.close()
-  table = np.concatenate(records)
-  history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
-  return Result(observe(state)[0], bool(max_force <= force_tol), steps, max_force, e,
-                history, neighbor, reallocations)
+      bar.close()
+    table = np.concatenate(records)
+    history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
+    return Result(position, bool(max_force <= self.force_tol), steps, max_force, e,
+                  history, neighbor, reallocations)
+
+
+def equilibrate(energy_fn: Callable, shift_fn: Callable, R, radii, free=None,
+                method: str = 'fire', force_tol: Optional[float] = None,
+                max_steps: int = 100_000, chunk: int = 500, neighbor_fn=None,
+                neighbor=None, dt: Optional[float] = None, step: Optional[float] = None,
+                on_chunk: Optional[Callable] = None, progress: Optional[bool] = None,
+                **energy_kwargs) -> Result:
+  """One-shot :class:`Equilibrator` run (compiles each call; build an
+  Equilibrator to reuse the compilation)."""
+  return Equilibrator(energy_fn, shift_fn, radii, free, method, force_tol, chunk,
+                      neighbor_fn, dt, step).run(R, max_steps, neighbor, on_chunk,
+                                                 progress, **energy_kwargs)
