@@ -244,6 +244,14 @@ class Scene:
 
   # -- analysis -------------------------------------------------------------
 
+  def forces(self, R, neighbor=None, **energy_kwargs):
+    """Net forces ``[n, 3]`` (fixed bubbles' rows zeroed) at positions ``R``."""
+    R = jnp.asarray(R)
+    if neighbor is None and self.neighbor_fn is not None:
+      neighbor = self.neighbor_fn.allocate(R)
+    F = -jax.grad(self.energy_fn)(R, neighbor, **energy_kwargs)
+    return np.where(self.free[:, None], np.asarray(F), 0.)
+
   def contacts(self, R, neighbor=None):
     """Durian contacts (overlapping pairs and walls) at positions ``R``."""
     R = jnp.asarray(R)

@@ -1,0 +1,87 @@
+"""Command line: ``foam-md run | render | plot``.
+
+Errors in the input print one line (``foam-md: error: ...``) and exit with
+status 2, without a traceback. Heavy modules are imported only by the command
+that needs them, so ``foam-md --help`` is instant.
+"""
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from foam_md.errors import FoamInputError
+
+
+def _run(args):
+  from foam_md import config
+  cfg = config.load(args.config)
+  import jax
+  # accuracy runs in float64 unless the scene asks for float32
+  jax.config.update('jax_enable_x64', not cfg['equilibrate']['float32'])
+  from foam_md.runner import run_config
+  out = Path(args.out) if args.out else Path('runs') / Path(args.config).stem
+  log = (lambda line: None) if args.quiet else print
+  results = run_config(cfg, out, overwrite=args.force, log=log)
+  if not args.quiet:
+    t = results['timings']
+    print(f'wrote {out}/results.json, history.csv'
+          f'{", trajectory.extxyz" if cfg["output"]["trajectory"] else ""}'
+          f'{", sweep.csv" if "sweep" in results else ""} '
+          f'({t["total_in_run"]:.2f} s in the run, {time.perf_counter() - args.t0:.2f} s in all)')
+  return 0 if results['converged'] and results['valid'] else 1
+
+
+def _render(args):
+  from foam_md import render
+  path = render.render_path(args.source, args.out, backend=args.backend,
+                            subdivisions=args.subdivisions, capped=not args.uncapped,
+                            overwrite=args.force)
+  print(f'wrote {path}')
+  return 0
+
+
+def _plot(args):
+  from foam_md import plots
+  paths = plots.plot_run(args.run_dir, args.out, overwrite=args.force)
+  print('wrote ' + ', '.join(str(p) for p in paths))
+  return 0
+
+
+def parser():
+  p = argparse.ArgumentParser(prog='foam-md', description='Wet foams on jax-md.')
+  sub = p.add_subparsers(dest='command', required=True)
+  run = sub.add_parser('run', help='equilibrate the scene of a TOML config')
+  run.add_argument('config', help='scene config (.toml)')
+  run.add_argument('--out', help='run directory (default runs/<config name>)')
+  run.add_argument('--force', action='store_true', help='overwrite outputs already there')
+  run.add_argument('--quiet', action='store_true', help='print nothing but errors')
+  run.set_defaults(func=_run)
+  ren = sub.add_parser('render', help='draw the bubbles of a results.json or trajectory')
+  ren.add_argument('source', help='results.json, a run directory, or an .extxyz trajectory')
+  ren.add_argument('--out', required=True, help='picture file (.png)')
+  ren.add_argument('--backend', default='auto', choices=('auto', 'pyvista', 'matplotlib'))
+  ren.add_argument('--subdivisions', type=int, default=3, help='icosphere subdivisions per bubble')
+  ren.add_argument('--uncapped', action='store_true', help='raw singular Morse-Witten shapes')
+  ren.add_argument('--force', action='store_true', help='overwrite the picture')
+  ren.set_defaults(func=_render)
+  plo = sub.add_parser('plot', help='convergence and structure plots of a run directory')
+  plo.add_argument('run_dir')
+  plo.add_argument('--out', help='directory for the plots (default: the run directory)')
+  plo.add_argument('--force', action='store_true', help='overwrite existing plots')
+  plo.set_defaults(func=_plot)
+  return p
+
+
+def main(argv=None):
+  t0 = time.perf_counter()
+  args = parser().parse_args(argv)
+  args.t0 = t0
+  try:
+    return args.func(args)
+  except FoamInputError as error:
+    print(f'foam-md: error: {error}', file=sys.stderr)
+    return 2
+
+
+if __name__ == '__main__':
+  sys.exit(main())

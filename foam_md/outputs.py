@@ -1,0 +1,109 @@
+"""Run outputs: extended XYZ trajectory, history CSV, results JSON.
+
+A run directory holds ``trajectory.extxyz`` (one frame per logged chunk:
+positions, per-atom ``radius``, ``forces`` and ``fixed``; frame info ``step``,
+``energy`` (as calculator result), ``max_force``; readable by ``ase.io.read(path, index=':')`` and by
+OVITO), ``history.csv`` (``step,max_force,mean_force,energy`` per step, energy
+only where logged) and ``results.json``. Frames are appended and flushed as the
+run goes, so an interrupted run keeps what it wrote. Existing outputs are never
+replaced unless ``overwrite`` is set.
+"""
+import csv
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import ase.io
+from ase.calculators.singlepoint import SinglePointCalculator
+
+from foam_md.errors import FoamInputError
+
+RUN_FILES = ('results.json', 'history.csv', 'trajectory.extxyz', 'sweep.csv')
+
+
+def prepare_run_dir(path, overwrite=False) -> Path:
+  """Create the run directory; refuse if it holds outputs and not ``overwrite``."""
+  path = Path(path)
+  if path.exists() and not path.is_dir():
+    raise FoamInputError(f'{path}: exists and is not a directory')
+  existing = [f for f in RUN_FILES if (path / f).exists()]
+  if existing and not overwrite:
+    raise FoamInputError(f'{path}: already holds {", ".join(existing)}; '
+                         'use --force to overwrite or choose another --out')
+  path.mkdir(parents=True, exist_ok=True)
+  for f in existing:
+    (path / f).unlink()
+  return path
+
+
+class TrajectoryWriter:
+  """Appends frames of a scene to an extended XYZ file.
+
+  Args:
+    path: ``.extxyz`` file (created on the first frame).
+    atoms: template ``Atoms`` with ``radius`` and ``fixed`` arrays and the cell.
+  """
+
+  def __init__(self, path, atoms):
+    self.path, self.template = Path(path), atoms
+    self.frames = 0
+
+  def write(self, step, positions, forces, energy):
+    atoms = self.template.copy()
+    atoms.positions = np.asarray(positions)
+    forces = np.asarray(forces)
+    atoms.info.update(step=int(step),
+                      max_force=float(np.linalg.norm(forces, axis=1).max(initial=0.)))
+    # energy and forces travel as calculator results: ASE reads them back with
+    # atoms.get_potential_energy() / get_forces(), OVITO as frame attributes
+    atoms.calc = SinglePointCalculator(atoms, energy=float(energy), forces=forces)
+    ase.io.write(self.path, atoms, format='extxyz', append=self.frames > 0)
+    self.frames += 1
+
+
+def write_history(path, history) -> None:
+  """``step,max_force,mean_force,energy`` rows of a :class:`History`."""
+  with open(path, 'w', newline='') as handle:
+    out = csv.writer(handle)
+    out.writerow(['step', 'max_force', 'mean_force', 'energy'])
+    for s, a, b, e in zip(history.step, history.max_force, history.mean_force, history.energy):
+      out.writerow([int(s), repr(float(a)), repr(float(b)), '' if math.isnan(e) else repr(float(e))])
+
+
+def _plain(value):
+  if isinstance(value, dict):
+    return {k: _plain(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [_plain(v) for v in value]
+  if isinstance(value, np.ndarray):
+    return _plain(value.tolist())
+  if isinstance(value, (np.bool_,)):
+    return bool(value)
+  if isinstance(value, (np.integer,)):
+    return int(value)
+  if isinstance(value, (float, np.floating)):
+    value = float(value)
+    return value if math.isfinite(value) else None
+  return value
+
+
+def write_json(path, data) -> None:
+  """Write ``data`` as JSON atomically (temporary file, then rename)."""
+  path = Path(path)
+  tmp = path.with_suffix(path.suffix + '.tmp')
+  tmp.write_text(json.dumps(_plain(data), indent=1))
+  os.replace(tmp, path)
+
+
+def write_sweep(path, parameter, rows) -> None:
+  """One CSV row per sweep point: the parameter, convergence and energies."""
+  with open(path, 'w', newline='') as handle:
+    out = csv.writer(handle)
+    out.writerow([parameter, 'converged', 'valid', 'steps', 'max_force', 'energy_total',
+                  'energy_contacts', 'energy_external', 'pressure'])
+    for r in rows:
+      e = r['energy']
+      out.writerow([r[parameter], r['converged'], r['valid'], r['steps'], r['max_force'],
+                    e['total'], e['contacts'], e['external'], r.get('pressure')])
