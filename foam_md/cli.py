@@ -5,6 +5,7 @@ status 2, without a traceback. Heavy modules are imported only by the command
 that needs them, so ``foam-md --help`` is instant.
 """
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -18,6 +19,7 @@ def _run(args):
   import jax
   # accuracy runs in float64 unless the scene asks for float32
   jax.config.update('jax_enable_x64', not cfg['equilibrate']['float32'])
+  _compilation_cache(jax)
   from foam_md.runner import run_config
   out = Path(args.out) if args.out else Path('runs') / Path(args.config).stem
   log = (lambda line: None) if args.quiet else print
@@ -29,6 +31,16 @@ def _run(args):
           f'{", sweep.csv" if "sweep" in results else ""} '
           f'({t["total_in_run"]:.2f} s in the run, {time.perf_counter() - args.t0:.2f} s in all)')
   return 0 if results['converged'] and results['valid'] else 1
+
+
+def _compilation_cache(jax):
+  """Keep compiled XLA programs between runs (FOAM_MD_CACHE=off disables;
+  FOAM_MD_CACHE=DIR moves it), so repeating a scene skips most compile time."""
+  where = os.environ.get('FOAM_MD_CACHE', str(Path.home() / '.cache' / 'foam_md' / 'jax'))
+  if where.lower() in ('off', '0', 'no', ''):
+    return
+  jax.config.update('jax_compilation_cache_dir', where)
+  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.2)
 
 
 def _render(args):

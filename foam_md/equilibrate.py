@@ -205,12 +205,16 @@ class Equilibrator:
 
       maxf0 = stats(observe(state)[1])[0]
       hist = jnp.zeros((chunk, 2), radii.dtype)
-      return lax.while_loop(cond, body, (state, nbr, 0, maxf0, hist))
+      state, nbr, k, maxf, hist = lax.while_loop(cond, body, (state, nbr, 0, maxf0, hist))
+      # the energy is evaluated once per chunk, inside the same compilation
+      return state, nbr, k, maxf, hist, energy(observe(state)[0], nbr, **kwargs)
+
+    def init(R, nbr, kwargs):
+      state = init_fn(R, neighbor=nbr, **kwargs)
+      return state, stats(observe(state)[1]), energy(R, nbr, **kwargs)
 
     self._run_chunk = jax.jit(run_chunk)
-    self._init = jax.jit(lambda R, nbr, kwargs: init_fn(R, neighbor=nbr, **kwargs))
-    self._energy = jax.jit(lambda R, nbr, kwargs: energy(R, nbr, **kwargs))
-    self._stats = jax.jit(stats)
+    self._init = jax.jit(init)
 
   def run(self, R, max_steps: int = 100_000, neighbor=None,
           on_chunk: Optional[Callable] = None, progress: Optional[bool] = None,
@@ -231,10 +235,9 @@ class Equilibrator:
     if self.neighbor_fn is not None and neighbor is None:
       neighbor = self.neighbor_fn.allocate(R)
     observe, chunk = self._observe, self.chunk
-    state = self._init(R, neighbor, kw)
+    state, (max_force, mean_force), e = self._init(R, neighbor, kw)
+    max_force, mean_force, e = float(max_force), float(mean_force), float(e)
     position, F = observe(state)
-    max_force, mean_force = (float(x) for x in self._stats(F))
-    e = float(self._energy(position, neighbor, kw))
     steps, reallocations = 0, 0
     records = [np.array([[0, max_force, mean_force, e]])]
     if on_chunk is not None:
@@ -242,7 +245,7 @@ class Equilibrator:
     bar = _progress(max_steps, progress if max_steps > 10 * chunk else False)
     while steps < max_steps and not max_force <= self.force_tol:
       budget = min(chunk, max_steps - steps)
-      new_state, new_nbr, k, maxf, hist = self._run_chunk(state, neighbor, budget, kw)
+      new_state, new_nbr, k, maxf, hist, e = self._run_chunk(state, neighbor, budget, kw)
       if self.neighbor_fn is not None and bool(new_nbr.did_buffer_overflow):
         # redo the chunk from the last good state with a bigger list
         neighbor = self.neighbor_fn.allocate(observe(state)[0])
@@ -254,7 +257,7 @@ class Equilibrator:
       steps += k
       max_force = float(maxf)
       position, F = observe(state)
-      e = float(self._energy(position, neighbor, kw))
+      e = float(e)
       rows = np.column_stack([np.arange(steps - k + 1, steps + 1), np.asarray(hist[:k]),
                               np.full(k, np.nan)])
       rows[-1, 3] = e

@@ -26,7 +26,7 @@ from foam_md import structures
 from foam_md.equilibrate import Equilibrator
 from foam_md.errors import FoamInputError
 from foam_md.space import make_space
-from foam_md.walls import Wall, check_inside
+from foam_md.walls import Wall, check_inside, wall_arrays
 
 # Above this many bubbles a neighbour list beats all pairs (and keeps the
 # Morse-Witten slot table small).
@@ -153,6 +153,7 @@ class Scene:
           f'interaction range {self.cutoff:.4g}; repeat the cell')
     self._build()
     self._equilibrators = {}
+    self._evaluate_jit = None
 
   @classmethod
   def from_atoms(cls, atoms, **kwargs):
@@ -244,46 +245,59 @@ class Scene:
 
   # -- analysis -------------------------------------------------------------
 
-  def forces(self, R, neighbor=None, **energy_kwargs):
-    """Net forces ``[n, 3]`` (fixed bubbles' rows zeroed) at positions ``R``."""
-    R = jnp.asarray(R)
-    if neighbor is None and self.neighbor_fn is not None:
-      neighbor = self.neighbor_fn.allocate(R)
-    F = -jax.grad(self.energy_fn)(R, neighbor, **energy_kwargs)
-    return np.where(self.free[:, None], np.asarray(F), 0.)
+  def _evaluate(self, R, neighbor, kwargs):
+    """Jitted once per scene: energies, masked forces and the contacts (Durian)
+    or the contact solution (Morse-Witten) at positions ``R``."""
+    contact_e = self.contact_energy(R, neighbor, **kwargs)
+    external_e = self.external_energy(R, **kwargs) if self.external_energy else jnp.zeros(())
+    F = -jax.grad(self.energy_fn)(R, neighbor, **kwargs)
+    F = jnp.where(jnp.asarray(self.free)[:, None], F, 0.)
+    if self.model.name == 'morse_witten':
+      detail = self._solve(R, neighbor, **kwargs)
+    else:
+      detail = self._durian_contacts(R, neighbor)
+    return contact_e, external_e, F, detail
 
-  def contacts(self, R, neighbor=None):
-    """Durian contacts (overlapping pairs and walls) at positions ``R``."""
-    R = jnp.asarray(R)
+  def _durian_contacts(self, R, neighbor):
     radii = jnp.asarray(self.radii)
-    if neighbor is None and self.neighbor_fn is not None:
-      neighbor = self.neighbor_fn.allocate(R)
-    i, j = contacts_lib.neighbor_pairs(neighbor) if neighbor is not None else contacts_lib.all_pairs(self.n)
+    i, j = (contacts_lib.neighbor_pairs(neighbor) if neighbor is not None
+            else contacts_lib.all_pairs(self.n))
     con = contacts_lib.pair_contacts(self.space.displacement, R, radii, i, j)
     if self.walls:
-      from foam_md.walls import wall_arrays
       normals, offsets = wall_arrays(self.walls)
       con = contacts_lib.concatenate(con, contacts_lib.wall_contacts(R, radii, normals, offsets))
-    return jax.tree_util.tree_map(np.asarray, con)
+    return con
+
+  def evaluate(self, R, neighbor=None, **energy_kwargs):
+    """``(contact energy, external energy, forces [n, 3], detail)`` as numpy,
+    where detail is the Durian :class:`~foam_md.contacts.Contacts` or the
+    Morse-Witten :class:`~foam_md.morse_witten.Solution`."""
+    R = jnp.asarray(R)
+    if neighbor is None and self.neighbor_fn is not None:
+      neighbor = self.neighbor_fn.allocate(R)
+    if self._evaluate_jit is None:
+      self._evaluate_jit = jax.jit(self._evaluate)
+    kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
+    return jax.tree_util.tree_map(np.asarray, self._evaluate_jit(R, neighbor, kw))
+
+  def forces(self, R, neighbor=None, **energy_kwargs):
+    """Net forces ``[n, 3]`` (fixed bubbles' rows zeroed) at positions ``R``."""
+    return self.evaluate(R, neighbor, **energy_kwargs)[2]
 
   def analyse(self, R, neighbor=None, **energy_kwargs) -> dict:
     """Contacts, energies, pressure and validity at positions ``R`` ``[n, 3]``,
     as the plain-Python dict written to ``results.json``."""
-    R = jnp.asarray(R)
-    if neighbor is None and self.neighbor_fn is not None:
-      neighbor = self.neighbor_fn.allocate(R)
-    kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
-    e_contacts = float(self.contact_energy(R, neighbor, **kw))
-    e_external = float(self.external_energy(R, **kw)) if self.external_energy else 0.
+    e_contacts, e_external, _, detail = self.evaluate(R, neighbor, **energy_kwargs)
+    e_contacts, e_external = float(e_contacts), float(e_external)
     m = self.model
     out = {'valid': True, 'validity_reason': None, 'invalid_bubbles': []}
     if m.name == 'durian':
-      con = self.contacts(R, neighbor)
+      con = detail
       keep = con.mask & (con.overlap > 0)
       force = np.asarray(durian_lib.contact_force(con.overlap, m.k, m.alpha))
       x_i = x_j = None
     else:
-      sol = jax.tree_util.tree_map(np.asarray, self._solve(R, neighbor, **kw))
+      sol = detail
       con, force, x_i, x_j = sol.contacts, sol.force, sol.x_i, sol.x_j
       keep = con.mask & (force > 0)
       out.update(_validity(sol, self.radii, m))

@@ -22,11 +22,10 @@ and r > 0.
      to where it drops below. Vertices inside the rim go onto the facet plane.
      A vertex only looks at its nearest contact, within half the angle to that
      contact's nearest neighbour.
-  2. Crisp rims. Vertices within 0.35 edge lengths of a rim move along their
-     great circle onto it (no icosphere triangle has all three corners that
-     close to one line); a triangle that the move would flip or squash gets
-     its vertices back. The facet is then a flat polygon with its corners on
-     the rim.
+  2. Crisp rims. Of every mesh edge that crosses a rim, the end nearer to the
+     rim moves along its great circle onto it; a triangle that the moves
+     would flip or squash gets its vertices back. The facet is then a flat
+     polygon with its corners on the rim.
   3. Every point stays on the inner side of every facet plane, so bubbles in
      contact do not cross each other's film.
   4. Volume. Morse-Witten has no l=0 part, so the raw surface has the sphere's
@@ -56,10 +55,6 @@ import trimesh
 
 from foam_md.errors import FoamInputError
 
-# Largest move of a vertex onto a rim, in icosphere edge lengths: below
-# sqrt(3)/4 = 0.433, the least height of an equilateral triangle over a line
-# through it, so no triangle gets all three corners snapped.
-_SNAP = 0.35
 # A snapped triangle must keep this fraction of its spherical orientation.
 _MIN_ORIENTATION = 0.2
 # Floor of r / R: keeps the surface star-shaped for any force.
@@ -130,7 +125,7 @@ def bubble_mesh(center, radius, directions, forces, displacements=None, subdivis
     displacements = facet_displacements(radius, directions, forces)
   else:
     displacements = _array(displacements, 'displacements', (len(forces),))
-  units, faces, edge, unit_volume = _icosphere(subdivisions)
+  units, faces, edges, unit_volume = _icosphere(subdivisions)
   pressed = np.flatnonzero(forces > 0)
   normals, loads = directions[pressed], forces[pressed]
   heights = radius + displacements[pressed]
@@ -142,7 +137,7 @@ def bubble_mesh(center, radius, directions, forces, displacements=None, subdivis
   target = 4.0 / 3.0 * np.pi * radius**3
   sphere_scale = (4.0 / 3.0 * np.pi / unit_volume) ** (1.0 / 3.0)
   if capped:
-    dirs, label = _facet_layout(units, faces, edge, normals, loads, heights, radius, sphere_scale)
+    dirs, label = _facet_layout(units, faces, edges, normals, loads, heights, radius, sphere_scale)
     planes = normals
   else:
     dirs, label = units, np.full(len(units), -1)
@@ -177,7 +172,7 @@ def bubble_mesh(center, radius, directions, forces, displacements=None, subdivis
 
 
 def _icosphere(subdivisions):
-  """Unit icosphere: directions [m, 3], faces [F, 3], mean edge angle, volume."""
+  """Unit icosphere: directions [m, 3], faces [F, 3], edges [E, 2], volume."""
   try:
     level = operator.index(subdivisions)
   except TypeError:
@@ -193,12 +188,12 @@ def _unit_icosphere(level):
   sphere = trimesh.creation.icosphere(subdivisions=level, radius=1.0)
   units = sphere.vertices / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
   faces = np.asarray(sphere.faces)
-  edges = sphere.edges_unique
-  edge = float(np.mean(np.arccos(np.clip(np.sum(units[edges[:, 0]] * units[edges[:, 1]], axis=1), -1, 1))))
+  edges = np.asarray(sphere.edges_unique)
   volume = float(np.sum(_orientation(units, faces)) / 6.0)
   units.setflags(write=False)
   faces.setflags(write=False)
-  return units, faces, edge, volume
+  edges.setflags(write=False)
+  return units, faces, edges, volume
 
 
 def _orientation(dirs, faces):
@@ -219,7 +214,7 @@ def _free_surface(dirs, directions, forces, radius):
   return radius - green(dirs @ directions.T) @ forces
 
 
-def _facet_layout(units, faces, edge, normals, forces, heights, radius, scale):
+def _facet_layout(units, faces, edges, normals, forces, heights, radius, scale):
   """Vertex directions with rims snapped, and the facet each vertex lies on.
 
   Returns (dirs [m, 3], label [m]) with label the index into `normals` of the
@@ -236,17 +231,22 @@ def _facet_layout(units, faces, edge, normals, forces, heights, radius, scale):
   gaps = np.arccos(np.clip(normals @ normals.T, -1, 1))
   np.fill_diagonal(gaps, np.inf)
   limit = np.minimum(0.5 * gaps.min(axis=1), 1.4)[near]
-  # A vertex at the contact point has no great circle to move along; it is
-  # always inside its facet.
-  label[theta <= 1e-9] = near[theta <= 1e-9]
   cand = np.flatnonzero((theta > 1e-9) & (theta < limit))
   axis = normals[near[cand]]
   away = units[cand] - np.cos(theta[cand])[:, None] * axis
   away /= np.linalg.norm(away, axis=1, keepdims=True)
   rim = _rim_angle(axis, away, limit[cand], normals, forces, heights[near[cand]], radius, scale)
 
+  # A vertex at the contact point is always inside its facet (and has no
+  # great circle to move along).
+  inside = theta <= 1e-9
+  inside[cand] = theta[cand] < rim
+  offset = np.full(len(units), np.inf)
+  offset[cand] = np.abs(theta[cand] - rim)
+  a, b = edges.T
+  crossing = inside[a] != inside[b]
+  snapped = np.isin(cand, np.where(offset[a] <= offset[b], a, b)[crossing])
   dirs = np.array(units)
-  snapped = np.abs(theta[cand] - rim) < _SNAP * edge
   dirs[cand[snapped]] = np.cos(rim[snapped])[:, None] * axis[snapped] + np.sin(rim[snapped])[:, None] * away[snapped]
   reference = _orientation(units, faces)
   while True:
@@ -256,8 +256,8 @@ def _facet_layout(units, faces, edge, normals, forces, heights, radius, scale):
       break
     snapped &= ~revert
     dirs[cand[revert]] = units[cand[revert]]
-  inside = snapped | (theta[cand] < rim)
-  label[cand[inside]] = near[cand[inside]]
+  inside[cand[snapped]] = True
+  label[inside] = near[inside]
   return dirs, label
 
 
