@@ -186,7 +186,7 @@ class Equilibrator:
       return jnp.max(jnp.where(free, norm, 0.)), jnp.sum(jnp.where(free, norm, 0.)) / n_free
 
     def overflow(nbr):
-      return nbr.did_buffer_overflow if use_nbr else jnp.zeros((), bool)
+      return (nbr.did_buffer_overflow != 0) if use_nbr else jnp.zeros((), bool)
 
     def run_chunk(state, nbr, budget, kwargs):
       def cond(carry):
@@ -232,13 +232,20 @@ class Equilibrator:
       raise FoamInputError(f'max_steps must be >= 0, got {max_steps}')
     R = jnp.asarray(R)
     kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
-    if self.neighbor_fn is not None and neighbor is None:
-      neighbor = self.neighbor_fn.allocate(R)
+    reallocations = 0
+    if self.neighbor_fn is not None:
+      if neighbor is not None:
+        # a list handed in may be stale or too small for R
+        neighbor = neighbor.update(R)
+        if bool(neighbor.did_buffer_overflow):
+          neighbor, reallocations = None, 1
+      if neighbor is None:
+        neighbor = self.neighbor_fn.allocate(R)
     observe, chunk = self._observe, self.chunk
     state, (max_force, mean_force), e = self._init(R, neighbor, kw)
     max_force, mean_force, e = float(max_force), float(mean_force), float(e)
     position, F = observe(state)
-    steps, reallocations = 0, 0
+    steps, retries = 0, 0
     records = [np.array([[0, max_force, mean_force, e]])]
     if on_chunk is not None:
       on_chunk(0, position, F, e)
@@ -247,12 +254,18 @@ class Equilibrator:
       budget = min(chunk, max_steps - steps)
       new_state, new_nbr, k, maxf, hist, e = self._run_chunk(state, neighbor, budget, kw)
       if self.neighbor_fn is not None and bool(new_nbr.did_buffer_overflow):
-        # redo the chunk from the last good state with a bigger list
-        neighbor = self.neighbor_fn.allocate(observe(state)[0])
+        # redo the chunk from the last good state with a bigger list; a chunk
+        # that overflows again gets ever more spare capacity
+        retries += 1
+        if retries > 10:
+          raise RuntimeError('the neighbour list overflows however large it is made; '
+                             'the structure is exploding')
+        capacity = neighbor.idx.shape[-1] if neighbor.idx.ndim == 2 else neighbor.idx.size
+        neighbor = self.neighbor_fn.allocate(observe(state)[0],
+                                             extra_capacity=(retries - 1) * capacity // 2)
         reallocations += 1
-        if reallocations > 20:
-          raise RuntimeError('neighbour list keeps overflowing; the structure is exploding')
         continue
+      retries = 0
       state, neighbor, k = new_state, new_nbr, int(k)
       steps += k
       max_force = float(maxf)

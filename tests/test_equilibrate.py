@@ -1,0 +1,114 @@
+"""Minimisers: convergence to analytic equilibria, fixed bubbles, neighbour-list
+overflow redo, history records, interrupted runs keep their frames."""
+import numpy as np
+import pytest
+import ase.io
+
+from foam_md import outputs, structures
+from foam_md.equilibrate import METHODS
+from foam_md.scene import HarmonicCage, Model, Scene
+
+
+@pytest.fixture(scope='module')
+def durian_pair_scene():
+  # two unit bubbles in the cage k_p = 1: r* = (k_p r0 + k_D) / (k_p + k_D)
+  return Scene(structures.bubble_pair(2.0).positions, 1.0, model=Model('durian'),
+               externals=[HarmonicCage(r0=0.9)])
+
+
+@pytest.mark.parametrize('method', METHODS)
+def test_methods_reach_the_analytic_durian_equilibrium(durian_pair_scene, method):
+  for r0 in (0.6, 0.9):
+    result = durian_pair_scene.equilibrate(method=method, force_tol=1e-12, r0=r0)
+    assert result.converged and result.max_force <= 1e-12
+    r = np.abs(np.asarray(result.position)[:, 0])
+    np.testing.assert_allclose(r, (r0 + 0.5) / 1.5, atol=1e-11)
+
+
+@pytest.fixture(scope='module')
+def fcc_cell():
+  atoms = structures.fcc_cluster(0.2)
+  R = atoms.positions.copy()
+  R[0] += [0.08, 0.05, -0.03]
+  return R
+
+
+@pytest.mark.parametrize('method', METHODS)
+def test_fixed_bubbles_never_move(fcc_cell, method):
+  scene = Scene(fcc_cell, 1.0, model=Model('durian'), fixed='outer')
+  frames = []
+  result = scene.equilibrate(method=method, chunk=20,
+                             on_chunk=lambda step, R, F, e: frames.append(np.asarray(R)))
+  assert result.converged
+  for R in frames:
+    np.testing.assert_array_equal(R[1:], fcc_cell[1:])
+  np.testing.assert_allclose(np.asarray(result.position)[0], 0., atol=1e-9)
+
+
+def test_history_records_every_step_and_logged_energies(fcc_cell):
+  scene = Scene(fcc_cell, 1.0, model=Model('durian'), fixed='outer')
+  result = scene.equilibrate(chunk=25)
+  h = result.history
+  assert h.step[0] == 0 and h.step[-1] == result.steps == len(h.step) - 1
+  assert h.max_force[-1] == result.max_force
+  logged = ~np.isnan(h.energy)
+  assert logged[0] and logged[-1] and logged.sum() == 1 + int(np.ceil(result.steps / 25))
+  # the logged energy is the energy at that step
+  assert h.energy[-1] == pytest.approx(float(scene.energy_fn(result.position)), abs=1e-15)
+  assert np.all(h.mean_force <= h.max_force + 1e-18)
+
+
+def test_max_steps_zero_evaluates_only(fcc_cell):
+  scene = Scene(fcc_cell, 1.0, model=Model('durian'), fixed='outer')
+  result = scene.equilibrate(max_steps=0)
+  assert result.steps == 0 and not result.converged
+  np.testing.assert_array_equal(np.asarray(result.position), fcc_cell)
+  F = scene.forces(fcc_cell)
+  assert result.max_force == pytest.approx(np.linalg.norm(F, axis=1).max(), rel=1e-14)
+
+
+def test_neighbor_list_overflow_is_redone_not_silent():
+  # a dilute cloud pulled together by a cage: the list allocated at the start
+  # is far too small for the compact ball at the end
+  rng = np.random.default_rng(3)
+  R = rng.uniform(-12., 12., size=(80, 3))
+  radii = rng.uniform(0.9, 1.1, size=80)
+  cage = [HarmonicCage(r0=0., k=0.05)]
+  scene = Scene(R, radii, None, Model('durian'), cage, neighbor_list=True)
+  result = scene.equilibrate(chunk=100)
+  assert result.reallocations >= 1 and result.converged
+  # no pair was missed: the all-pairs forces vanish at the final state too
+  all_pairs = Scene(R, radii, None, Model('durian'), cage, neighbor_list=False)
+  F = all_pairs.forces(result.position)
+  assert np.linalg.norm(F, axis=1).max() < 1e-9
+  assert all_pairs.analyse(result.position)['energy']['total'] == pytest.approx(result.energy, rel=1e-12)
+  assert len(all_pairs.analyse(result.position)['contacts']) > 150
+
+
+def test_neighbor_list_and_all_pairs_reach_the_same_crystal():
+  atoms = structures.fcc_crystal(0.2, (3, 3, 3))
+  R, radii, box = structures.to_arrays(atoms)
+  R = R + np.random.default_rng(0).normal(scale=0.03, size=R.shape)
+  results = [Scene(R, radii, box, Model('durian'), neighbor_list=nl).equilibrate()
+             for nl in (True, False)]
+  assert all(r.converged for r in results)
+  np.testing.assert_allclose(np.asarray(results[0].position), np.asarray(results[1].position),
+                             atol=1e-8)
+  assert results[0].energy == pytest.approx(results[1].energy, rel=1e-12)
+
+
+def test_interrupted_run_keeps_written_frames(tmp_path, fcc_cell):
+  scene = Scene(fcc_cell, 1.0, model=Model('durian'), fixed='outer')
+  writer = outputs.TrajectoryWriter(tmp_path / 'trajectory.extxyz', scene.to_atoms())
+
+  def on_chunk(step, R, F, e):
+    writer.write(step, R, F, e)
+    if writer.frames == 3:
+      raise KeyboardInterrupt
+
+  with pytest.raises(KeyboardInterrupt):
+    scene.equilibrate(chunk=5, on_chunk=on_chunk)
+  frames = ase.io.read(tmp_path / 'trajectory.extxyz', index=':')
+  assert [f.info['step'] for f in frames] == [0, 5, 10]
+  np.testing.assert_array_equal(frames[0].arrays['radius'], np.ones(13))
+  np.testing.assert_array_equal(frames[0].arrays['fixed'], np.arange(13) > 0)
