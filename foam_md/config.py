@@ -120,6 +120,11 @@ def _check_type(where, kind, v):
           and all(_finite_number(y) for y in x[1:]) for x in v),
       'auto_bool': lambda: isinstance(v, bool) or v == 'auto',
   }[kind]
+  if kind == VECTOR_LIST and isinstance(v, list):
+    for n, x in enumerate(v):
+      if not _vector(x):
+        raise FoamInputError(f'{where}: bubble {n} has position {x!r}; '
+                             'expected 3 finite numbers')
   if not ok():
     expected = {str: 'a string', bool: 'true or false', int: 'an integer', NUMBER: 'a finite number',
                 VECTOR: 'a list of 3 numbers', VECTOR_LIST: 'a list of [x, y, z] lists',

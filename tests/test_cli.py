@@ -1,0 +1,151 @@
+"""Configs and the command line: every config error gives one clear line and a
+non-zero exit, nothing is overwritten without --force, and runs end to end."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ase.io
+
+from foam_md import cli, config
+from foam_md.errors import FoamInputError
+
+CONFIGS = Path(__file__).resolve().parent.parent / 'configs'
+
+PAIR = """
+[model]
+name = "durian"
+
+[structure]
+kind = "positions"
+positions = [[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]
+radii = 1.0
+
+[[external]]
+kind = "harmonic_cage"
+r0 = 0.7
+k = 1.0
+
+[equilibrate]
+force_tol = 1e-12
+"""
+
+
+def _write(tmp_path, text, name='scene.toml'):
+  path = tmp_path / name
+  path.write_text(text)
+  return path
+
+
+def _run(argv, capsys):
+  code = cli.main(argv)
+  captured = capsys.readouterr()
+  return code, captured.out, captured.err
+
+
+BAD = [
+    ('unknown key', PAIR.replace('radii = 1.0', 'radii = 1.0\nradius = 2.0'),
+     'structure.radius: unknown key'),
+    ('unknown table', PAIR + '\n[solver]\nx = 1\n', 'solver: unknown table'),
+    ('wrong type', PAIR.replace('r0 = 0.7', 'r0 = "wide"'),
+     "external[0].r0: expected a finite number, got 'wide'"),
+    ('negative radius', PAIR.replace('radii = 1.0', 'radii = [1.0, -0.5]'),
+     'bubble 1 has radius -0.5'),
+    ('NaN position', PAIR.replace('[1.0, 0.0, 0.0]]', '[nan, 0.0, 0.0]]'),
+     'structure.positions: bubble 1 has position [nan, 0.0, 0.0]'),
+    ('bubble outside a wall', PAIR + '\n[[external]]\nkind = "wall"\nnormal = [-1.0, 0.0, 0.0]\noffset = -0.5\n',
+     'bubble 1 starts outside wall 0'),
+    ('unknown model', PAIR.replace('name = "durian"', 'name = "plateau"'),
+     "model.name: unknown value 'plateau'"),
+    ('unknown method', PAIR.replace('force_tol = 1e-12', 'method = "bfgs"'),
+     "equilibrate.method: unknown value 'bfgs'"),
+    ('key of another external kind', PAIR.replace('k = 1.0', 'k = 1.0\nnormal = [0.0, 0.0, 1.0]'),
+     'external[0].normal: not a key of kind "harmonic_cage"'),
+    ('missing table', '[model]\nname = "durian"\n', '[structure]: missing table'),
+    ('bad TOML', '[model\nname = 1', 'not valid TOML'),
+]
+
+
+@pytest.mark.parametrize('name,text,message', BAD, ids=[b[0] for b in BAD])
+def test_config_errors_print_one_line_and_exit_nonzero(tmp_path, capsys, name, text, message):
+  path = _write(tmp_path, text)
+  code, out, err = _run(['run', str(path), '--out', str(tmp_path / 'run')], capsys)
+  assert code == 2
+  lines = err.strip().splitlines()
+  assert len(lines) == 1 and lines[0].startswith('foam-md: error: ')
+  assert message in lines[0]
+  assert 'Traceback' not in err
+  assert not (tmp_path / 'run' / 'results.json').exists()
+
+
+def test_missing_config_file(tmp_path, capsys):
+  code, _, err = _run(['run', str(tmp_path / 'nope.toml')], capsys)
+  assert code == 2 and 'config file not found' in err
+
+
+def test_nan_in_python_api_names_the_bubble():
+  from foam_md.scene import Scene
+  with pytest.raises(FoamInputError, match='bubble 1 has a non-finite position'):
+    Scene([[0., 0., 0.], [np.nan, 0., 0.]], 1.0)
+
+
+def test_every_shipped_config_validates():
+  paths = sorted(CONFIGS.glob('*.toml'))
+  assert len(paths) >= 6
+  for path in paths:
+    config.load(path)
+
+
+def test_run_writes_outputs_and_refuses_to_overwrite(tmp_path, capsys):
+  path = _write(tmp_path, PAIR)
+  out = tmp_path / 'run'
+  code, text, _ = _run(['run', str(path), '--out', str(out)], capsys)
+  assert code == 0 and 'converged' in text
+  results = json.loads((out / 'results.json').read_text())
+  for key in ('model', 'n_bubbles', 'converged', 'valid', 'steps', 'max_force', 'energy',
+              'positions', 'radii', 'box', 'liquid_fraction', 'pressure', 'contacts'):
+    assert key in results, key
+  assert results['model'] == 'durian' and results['n_bubbles'] == 2 and results['box'] is None
+  r_star = (0.7 + 0.5) / 1.5
+  np.testing.assert_allclose(np.abs(np.array(results['positions'])[:, 0]), r_star, atol=1e-11)
+  (contact,) = results['contacts']
+  assert (contact['i'], contact['j']) == (0, 1)
+  assert contact['overlap'] == pytest.approx(2 - 2 * r_star, abs=1e-11)
+  assert contact['force'] == pytest.approx(0.5 * (2 - 2 * r_star), abs=1e-11)
+  assert results['energy']['contacts'] == pytest.approx(4 / 9 * (1 - 0.7) ** 2, abs=1e-12)
+  frames = ase.io.read(out / 'trajectory.extxyz', index=':')
+  assert len(frames) >= 2 and frames[-1].arrays['radius'].tolist() == [1.0, 1.0]
+  assert frames[-1].get_potential_energy() == pytest.approx(results['energy']['total'], abs=1e-14)
+  history = np.genfromtxt(out / 'history.csv', delimiter=',', names=True)
+  assert history['step'][-1] == results['steps']
+
+  before = (out / 'results.json').read_bytes()
+  code, _, err = _run(['run', str(path), '--out', str(out)], capsys)
+  assert code == 2 and 'use --force' in err
+  assert (out / 'results.json').read_bytes() == before
+  code, _, _ = _run(['run', str(path), '--out', str(out), '--force'], capsys)
+  assert code == 0
+
+
+def test_console_script_end_to_end(tmp_path):
+  path = _write(tmp_path, PAIR)
+  exe = Path(sys.executable).parent / 'foam-md'
+  done = subprocess.run([str(exe), 'run', str(path), '--out', str(tmp_path / 'run')],
+                        capture_output=True, text=True, timeout=300)
+  assert done.returncode == 0, done.stderr
+  assert 'durian, 2 bubbles: converged' in done.stdout
+  assert json.loads((tmp_path / 'run' / 'results.json').read_text())['converged'] is True
+
+
+@pytest.mark.parametrize('name', ['mw_fcc_fixed_cage', 'durian_fcc_harmonic_cage'])
+def test_original_study_cell_scenes_converge_to_the_centre(tmp_path, capsys, name):
+  out = tmp_path / name
+  code, _, err = _run(['run', str(CONFIGS / f'{name}.toml'), '--out', str(out), '--quiet'], capsys)
+  assert code == 0, err
+  results = json.loads((out / 'results.json').read_text())
+  assert results['converged'] and results['valid']
+  assert results['max_force'] < 1e-10
+  # by symmetry the central bubble returns to the origin
+  np.testing.assert_allclose(results['positions'][0], 0., atol=1e-9)
