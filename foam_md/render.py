@@ -14,8 +14,9 @@ Backends:
                 it in a subprocess (about 2 s, once) and then opens the window
                 class the probe found directly.
   'matplotlib'  mplot3d polygons; slower for big foams but always works.
-  'auto'        pyvista when it renders here and the format suits it, else
-                matplotlib (with a warning naming the reason).
+  'auto'        pyvista when it renders here, else matplotlib (with a
+                warning naming the reason); matplotlib for formats pyvista
+                does not write (pdf, svg, ...).
 A cross-section (a plane cutting the meshes, with the walls as lines and a
 dotted sphere of the same volume around each centre) is drawn with matplotlib.
 """
@@ -100,12 +101,14 @@ def render_path(source, out, backend='auto', subdivisions=3, capped=True, overwr
     raise FoamInputError(f'{out}: file exists; pass overwrite=True to replace it')
   scene = load_scene(source)
   meshes = scene_meshes(scene, subdivisions=subdivisions, capped=capped)
+  if not meshes:
+    raise FoamInputError(f'{source}: no bubbles to draw')
   walls = _walls(scene)
   out.parent.mkdir(parents=True, exist_ok=True)
 
   if cross_section is not None:
     _draw_section(meshes, walls, out, cross_section, options)
-  elif backend == 'matplotlib':
+  elif backend == 'matplotlib' or suffix not in _PYVISTA_FORMATS:
     _draw_matplotlib(scene, meshes, walls, out, options)
   elif backend == 'pyvista':
     usable, reason = pyvista_status()
@@ -114,8 +117,6 @@ def render_path(source, out, backend='auto', subdivisions=3, capped=True, overwr
     _draw_pyvista(scene, meshes, walls, out, options)
   else:
     usable, reason = pyvista_status()
-    if suffix not in _PYVISTA_FORMATS:
-      usable, reason = False, f'pyvista does not write {out.suffix}'
     if usable:
       try:
         _draw_pyvista(scene, meshes, walls, out, options)
@@ -197,8 +198,9 @@ def pyvista_status():
   except subprocess.TimeoutExpired:
     return False, 'the off-screen test render did not finish in 120 s'
   if probe.returncode < 0:
-    return False, (f'VTK crashed opening an off-screen window (signal {-probe.returncode}): it needs EGL '
-                   '(apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) or OSMesa (apt-get install libosmesa6)')
+    return False, (f'VTK crashed opening an off-screen window (signal {-probe.returncode}): it needs '
+                   'EGL (apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) '
+                   'or OSMesa (apt-get install libosmesa6)')
   if probe.returncode != 0:
     last = probe.stderr.strip().splitlines()[-1:] or ['no message']
     return False, f'the off-screen test render failed: {last[0]}'
@@ -239,8 +241,8 @@ def _walls(scene):
 def _parts(meshes):
   """Faces grouped for drawing, and the facet rims.
 
-  Returns ({group: (vertices [v, 3], faces [f, 3])} for the groups 'free',
-  'fixed', 'free facet', 'fixed facet', and rims [s, 2, 3] segments).
+  Returns ({group: triangles [f, 3, 3]} for the groups 'free', 'fixed',
+  'free facet' and 'fixed facet' that have faces, and rims [s, 2, 3]).
   """
   groups = {}
   rims = []
@@ -252,14 +254,18 @@ def _parts(meshes):
     pairs = mesh.face_adjacency
     rim = (facet[pairs[:, 0]] != facet[pairs[:, 1]]) & (facet[pairs].max(axis=1) >= 0)
     rims.append(mesh.vertices[mesh.face_adjacency_edges[rim]])
-  triangles = {k: np.concatenate(v) for k, v in groups.items()}
-  parts = {k: (t.reshape(-1, 3), np.arange(3 * len(t)).reshape(-1, 3)) for k, t in triangles.items() if len(t)}
-  return parts, np.concatenate(rims) if rims else np.zeros((0, 2, 3))
+  parts = {k: np.concatenate(v) for k, v in groups.items()}
+  return {k: t for k, t in parts.items() if len(t)}, np.concatenate(rims)
 
 
 def _colour(group):
   base = np.array(to_rgb(FIXED_COLOUR if group.startswith('fixed') else FREE_COLOUR))
   return base * _FACET_SHADE if group.endswith('facet') else base
+
+
+def _opacity(group, options):
+  # Facets a little more opaque than the free surface, so they stand out.
+  return min(1.0, options['opacity'] + 0.3) if group.endswith('facet') else options['opacity']
 
 
 def _frame(meshes):
@@ -305,16 +311,15 @@ def _draw_pyvista(scene, meshes, walls, out, options):
     # supersampling works with it.
     plotter.enable_anti_aliasing('ssaa')
     plotter.enable_depth_peeling()
-    for group, (vertices, faces) in parts.items():
-      cells = np.hstack([np.full((len(faces), 1), 3), faces]).ravel()
-      opacity = min(1.0, options['opacity'] + 0.3) if group.endswith('facet') else options['opacity']
-      plotter.add_mesh(pyvista.PolyData(vertices, cells), color=_colour(group), opacity=opacity,
-                       smooth_shading=False, specular=0.3)
+    for group, triangles in parts.items():
+      cells = np.hstack([np.full((len(triangles), 1), 3), np.arange(3 * len(triangles)).reshape(-1, 3)])
+      plotter.add_mesh(pyvista.PolyData(triangles.reshape(-1, 3), cells.ravel()), color=_colour(group),
+                       opacity=_opacity(group, options), smooth_shading=False, specular=0.3)
     if len(rims):
       lines = np.hstack([np.full((len(rims), 1), 2), np.arange(2 * len(rims)).reshape(-1, 2)]).ravel()
       plotter.add_mesh(pyvista.PolyData(rims.reshape(-1, 3), lines=lines), color='black', line_width=1.5)
     for normal, offset in walls:
-      plane = pyvista.PolyData(_square(normal, offset, centre, 1.3 * extent), [4, 0, 1, 2, 3])
+      plane = pyvista.PolyData(_square(normal, offset, centre, 1.1 * extent), [4, 0, 1, 2, 3])
       plotter.add_mesh(plane, color=WALL_COLOUR, opacity=0.25)
     if scene.get('box') is not None:
       edges = _box_edges(scene['box'])
@@ -347,20 +352,20 @@ def _draw_matplotlib(scene, meshes, walls, out, options):
   light = view + np.array([0, 0, 0.6])
   light /= np.linalg.norm(light)
   polygons, colours = [], []
-  for group, (vertices, faces) in parts.items():
-    triangles = vertices[faces]
+  for group, triangles in parts.items():
     normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     shade = 0.35 + 0.65 * np.abs(normals @ light)
-    alpha = min(1.0, options['opacity'] + 0.3) if group.endswith('facet') else options['opacity']
-    colours.append(np.column_stack([shade[:, None] * _colour(group), np.full(len(shade), alpha)]))
+    colours.append(np.column_stack([shade[:, None] * _colour(group),
+                                    np.full(len(shade), _opacity(group, options))]))
     polygons.append(triangles)
   for normal, offset in walls:
-    polygons.append(_square(normal, offset, centre, 1.3 * extent)[None])
-    colours.append(np.array([[*to_rgb(WALL_COLOUR), 0.2]]))
+    # Two triangles: mplot3d (3.11) pads a ragged polygon list with garbage.
+    polygons.append(_square(normal, offset, centre, 1.1 * extent)[[[0, 1, 2], [0, 2, 3]]])
+    colours.append(np.tile([*to_rgb(WALL_COLOUR), 0.2], (2, 1)))
   # One collection, so that mplot3d depth-sorts walls and bubbles together.
-  ax.add_collection3d(Poly3DCollection([p for group in polygons for p in group],
-                                       facecolors=np.concatenate(colours), linewidths=0))
+  ax.add_collection3d(Poly3DCollection(np.concatenate(polygons), facecolors=np.concatenate(colours),
+                                       linewidths=0))
   if len(rims):
     ax.add_collection3d(Line3DCollection(rims, colors='black', linewidths=0.6))
   if scene.get('box') is not None:
@@ -368,7 +373,7 @@ def _draw_matplotlib(scene, meshes, walls, out, options):
   half = 0.55 * extent
   ax.set(xlim=(centre[0] - half, centre[0] + half), ylim=(centre[1] - half, centre[1] + half),
          zlim=(centre[2] - half, centre[2] + half))
-  ax.set_box_aspect((1, 1, 1))
+  ax.set_box_aspect((1, 1, 1), zoom=1.35)
   ax.view_init(options['elev'], options['azim'])
   ax.set_axis_off()
   if options['title']:

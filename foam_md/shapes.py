@@ -247,7 +247,8 @@ def _facet_layout(units, faces, edges, normals, forces, heights, radius, scale):
   crossing = inside[a] != inside[b]
   snapped = np.isin(cand, np.where(offset[a] <= offset[b], a, b)[crossing])
   dirs = np.array(units)
-  dirs[cand[snapped]] = np.cos(rim[snapped])[:, None] * axis[snapped] + np.sin(rim[snapped])[:, None] * away[snapped]
+  t = rim[snapped][:, None]
+  dirs[cand[snapped]] = np.cos(t) * axis[snapped] + np.sin(t) * away[snapped]
   reference = _orientation(units, faces)
   while True:
     squashed = _orientation(dirs, faces) < _MIN_ORIENTATION * reference

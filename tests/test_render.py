@@ -1,0 +1,190 @@
+"""Pictures of runs: render_path backends, cross-sections, plot_run (foam_md.render, foam_md.plots)."""
+import json
+import shutil
+import warnings
+
+import ase
+import ase.io
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+from foam_md import plots, render
+from foam_md.errors import FoamInputError
+
+
+def single_contact_x(f):
+  return f / (4 * np.pi) * (5 / 6 + np.log(f / (8 * np.pi)))
+
+
+@pytest.fixture
+def run_dir(tmp_path):
+  """A run: one bubble buoyed against the lid z = 0, and a free bubble pressed
+  up against a fixed one, with history and a three-frame trajectory."""
+  f = 0.3
+  x = single_contact_x(f)
+  positions = np.array([[0, 0, -(1 + x)], [3, 0, -3.5], [3, 0, -3.5 + 2 * (1 + x)]])
+  results = {
+      'model': 'morse_witten', 'n_bubbles': 3, 'positions': positions.tolist(),
+      'radii': [1.0, 1.0, 1.0], 'box': None, 'fixed': [False, False, True],
+      'walls': [{'normal': [0, 0, -1], 'offset': 0.0}],
+      'contacts': [
+          {'i': 0, 'wall': 0, 'force': f, 'overlap': -x, 'direction': [0, 0, 1], 'x_i': x},
+          {'i': 1, 'j': 2, 'force': f, 'overlap': -2 * x, 'direction': [0, 0, 1], 'x_i': x, 'x_j': x},
+      ],
+  }
+  run = tmp_path / 'run'
+  run.mkdir()
+  (run / 'results.json').write_text(json.dumps(results))
+  lines = ['step,max_force,mean_force,energy']
+  lines += [f'{s},{0.3 * np.exp(-s / 30)},{0.1 * np.exp(-s / 30)},{0.01 if s % 20 == 0 else ""}'
+            for s in range(0, 200, 10)]
+  (run / 'history.csv').write_text('\n'.join(lines) + '\n')
+  frames = []
+  for step, spread in ((0, 0.3), (100, 0.1), (200, 0.0)):
+    atoms = ase.Atoms('X3', positions=positions + spread * np.array([[1, 0, -1], [0, 1, 0], [0, 0, 0]]))
+    atoms.arrays['radius'] = np.ones(3)
+    atoms.arrays['fixed'] = np.array([False, False, True])
+    atoms.arrays['forces'] = np.zeros((3, 3))
+    atoms.info.update(step=step, energy=0.01, max_force=spread)
+    frames.append(atoms)
+  ase.io.write(run / 'trajectory.extxyz', frames)
+  return run
+
+
+def assert_picture(path):
+  """A real picture: varied pixels and many colours, not a blank canvas."""
+  rgb = imread(path)[..., :3]
+  assert rgb.std() > 0.02
+  codes = np.round(rgb * 255).astype(np.int64) @ [65536, 256, 1]
+  assert len(np.unique(codes)) > 50
+
+
+@pytest.mark.parametrize('source', ['results.json', '.', 'trajectory.extxyz'])
+def test_matplotlib_backend(run_dir, tmp_path, source):
+  out = render.render_path(run_dir / source, tmp_path / 'foam.png', backend='matplotlib', size=(300, 300))
+  assert out == tmp_path / 'foam.png'
+  assert_picture(out)
+
+
+def test_periodic_box_is_drawn(tmp_path):
+  results = {'model': 'durian', 'positions': [[1, 1, 1], [2.8, 1, 1]], 'radii': [1.0, 1.0],
+             'box': [[4, 0, 0], [0, 4, 0], [0, 0, 4]], 'fixed': [False, False], 'walls': [], 'contacts': []}
+  (tmp_path / 'results.json').write_text(json.dumps(results))
+  plain = render.render_path(tmp_path, tmp_path / 'plain.png', backend='matplotlib', size=(300, 300))
+  results['box'] = None
+  (tmp_path / 'results.json').write_text(json.dumps(results))
+  boxless = render.render_path(tmp_path, tmp_path / 'boxless.png', backend='matplotlib', size=(300, 300))
+  assert_picture(plain)
+  assert not np.array_equal(imread(plain), imread(boxless))
+
+
+def test_trajectory_without_results_draws_spheres(run_dir, tmp_path):
+  alone = tmp_path / 'alone'
+  alone.mkdir()
+  shutil.copy(run_dir / 'trajectory.extxyz', alone)
+  scene = render.load_scene(alone / 'trajectory.extxyz')
+  assert scene['model'] == 'durian' and scene['contacts'] == []
+  np.testing.assert_array_equal(scene['fixed'], [False, False, True])
+  assert_picture(render.render_path(alone / 'trajectory.extxyz', tmp_path / 'spheres.png',
+                                    backend='matplotlib', size=(300, 300)))
+
+
+def test_pyvista_backend(run_dir, tmp_path):
+  usable, reason = render.pyvista_status()
+  if not usable:
+    pytest.skip(f'pyvista cannot render off-screen here: {reason}')
+  out = render.render_path(run_dir, tmp_path / 'foam.png', backend='pyvista', size=(300, 300))
+  assert_picture(out)
+
+
+def test_auto_backend_and_uncapped(run_dir, tmp_path):
+  usable, _ = render.pyvista_status()
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter('always')
+    out = render.render_path(run_dir, tmp_path / 'foam.png', capped=False, size=(300, 300))
+  assert_picture(out)
+  # It falls back, with a warning, only where pyvista cannot render.
+  assert any('pyvista not used' in str(w.message) for w in caught) == (not usable)
+  # pyvista writes no PDF, so 'auto' draws that with matplotlib.
+  pdf = render.render_path(run_dir, tmp_path / 'foam.pdf', size=(300, 300))
+  assert pdf.read_bytes().startswith(b'%PDF')
+
+
+def test_cross_section_of_bubble_against_wall(run_dir, tmp_path):
+  out = render.render_path(run_dir, tmp_path / 'section.png', cross_section=([0, -1, 0], 0.0),
+                           subdivisions=4, size=(400, 300))
+  assert_picture(out)
+  with pytest.raises(FoamInputError, match='misses every bubble'):
+    render.render_path(run_dir, tmp_path / 'none.png', cross_section=([0, 1, 0], 5.0))
+  with pytest.raises(FoamInputError, match='cross_section must be'):
+    render.render_path(run_dir, tmp_path / 'bad.png', cross_section=[0, 1, 0])
+
+
+def test_render_refuses_to_overwrite(run_dir, tmp_path):
+  out = tmp_path / 'foam.png'
+  out.write_bytes(b'keep')
+  with pytest.raises(FoamInputError, match='exists'):
+    render.render_path(run_dir, out, backend='matplotlib')
+  assert out.read_bytes() == b'keep'
+  render.render_path(run_dir, out, backend='matplotlib', overwrite=True, size=(200, 200))
+  assert_picture(out)
+
+
+def test_render_errors_name_the_problem(run_dir, tmp_path):
+  out = tmp_path / 'foam.png'
+  with pytest.raises(FoamInputError, match='file missing'):
+    render.render_path(tmp_path / 'nothing.json', out)
+  with pytest.raises(FoamInputError, match='no results.json'):
+    render.render_path(tmp_path, out)
+  (tmp_path / 'notes.txt').write_text('hello')
+  with pytest.raises(FoamInputError, match='not a results.json or trajectory'):
+    render.render_path(tmp_path / 'notes.txt', out)
+  (tmp_path / 'config.json').write_text('{"n_bubbles": 3}')
+  with pytest.raises(FoamInputError, match='not a results.json'):
+    render.render_path(tmp_path / 'config.json', out)
+  (tmp_path / 'broken.extxyz').write_text('garbage\n')
+  with pytest.raises(FoamInputError, match='not a readable extended-XYZ'):
+    render.render_path(tmp_path / 'broken.extxyz', out)
+  ase.io.write(tmp_path / 'bare.extxyz', ase.Atoms('X2', positions=[[0, 0, 0], [2, 0, 0]]))
+  with pytest.raises(FoamInputError, match="lacks the per-atom 'radius'"):
+    render.render_path(tmp_path / 'bare.extxyz', out)
+  with pytest.raises(FoamInputError, match='unknown backend'):
+    render.render_path(run_dir, out, backend='blender')
+  with pytest.raises(FoamInputError, match='unknown render option'):
+    render.render_path(run_dir, out, colour='red')
+  with pytest.raises(FoamInputError, match='unsupported image format'):
+    render.render_path(run_dir, tmp_path / 'foam.xyz')
+  with pytest.raises(FoamInputError, match='bad resolution'):
+    render.render_path(run_dir, out, subdivisions=-2)
+  empty = {'model': 'durian', 'positions': [], 'radii': []}
+  (tmp_path / 'results.json').write_text(json.dumps(empty))
+  with pytest.raises(FoamInputError, match='no bubbles to draw'):
+    render.render_path(tmp_path, out)
+  assert not out.exists()
+
+
+def test_plot_run_writes_the_three_plots(run_dir, tmp_path):
+  paths = plots.plot_run(run_dir, out_dir=tmp_path / 'plots')
+  assert [p.name for p in paths] == ['convergence.png', 'structure.png', 'summary.png']
+  for path in paths:
+    assert_picture(path)
+  with pytest.raises(FoamInputError, match='exists'):
+    plots.plot_run(run_dir, out_dir=tmp_path / 'plots')
+  assert plots.plot_run(run_dir, out_dir=tmp_path / 'plots', overwrite=True) == paths
+
+
+def test_plot_run_with_history_only_and_bad_runs(run_dir, tmp_path):
+  (run_dir / 'trajectory.extxyz').unlink()
+  assert [p.name for p in plots.plot_run(run_dir)] == ['convergence.png']
+  history = plots.read_history(run_dir / 'history.csv')
+  assert np.isnan(history['energy'][1]) and history['energy'][0] == 0.01
+  with pytest.raises(FoamInputError, match='run directory missing'):
+    plots.plot_run(tmp_path / 'nowhere')
+  empty = tmp_path / 'empty'
+  empty.mkdir()
+  with pytest.raises(FoamInputError, match='no history.csv or trajectory.extxyz'):
+    plots.plot_run(empty)
+  (empty / 'history.csv').write_text('step,force\n1,2\n')
+  with pytest.raises(FoamInputError, match='missing column max_force, mean_force'):
+    plots.plot_run(empty)
