@@ -29,7 +29,7 @@ SCHEMA = {
         'name': (str, None),
         'k': (NUMBER, 0.5),
         'alpha': (NUMBER, 2.0),
-        'margin': (NUMBER, 0.1),
+        'margin': (NUMBER, 0.2),
         'tol': (NUMBER, None),
         'max_iterations': (int, 50),
         'force_threshold': (NUMBER, 0.5),
@@ -72,6 +72,7 @@ SCHEMA = {
         'neighbor_list': ('auto_bool', 'auto'),
         'skin': (NUMBER, 0.2),
         'float32': (bool, False),
+        'prerelax': ('auto_bool', 'auto'),
     },
     'sweep': {
         'r0': (NUMBER_OR_LIST, None),

@@ -56,7 +56,9 @@ class History:
 class Result:
   """Outcome of :func:`equilibrate`. ``position`` ``[n, 3]``; ``steps`` taken;
   ``max_force`` at the end; ``energy`` at the end; ``neighbor`` the final
-  neighbour list (or None); ``reallocations`` of the neighbour list."""
+  neighbour list (or None); ``reallocations`` of the neighbour list;
+  ``stop_reason`` why a run stopped before converging or using its budget
+  (None otherwise)."""
   position: jnp.ndarray
   converged: bool
   steps: int
@@ -65,6 +67,7 @@ class Result:
   history: History
   neighbor: object
   reallocations: int
+  stop_reason: Optional[str] = None
 
 
 def masked_force_fn(energy_fn: Callable, free) -> Callable:
@@ -218,7 +221,7 @@ class Equilibrator:
 
   def run(self, R, max_steps: int = 100_000, neighbor=None,
           on_chunk: Optional[Callable] = None, progress: Optional[bool] = None,
-          **energy_kwargs) -> Result:
+          stop_fn: Optional[Callable] = None, **energy_kwargs) -> Result:
     """Equilibrate from positions ``R`` ``[n, 3]``.
 
     Args:
@@ -226,6 +229,8 @@ class Equilibrator:
       neighbor: an allocated neighbour list (allocated from ``R`` if None).
       on_chunk: ``on_chunk(step, R, F, energy)`` after each chunk, host side.
       progress: show a tqdm bar (default: when stderr is a terminal).
+      stop_fn: ``stop_fn(R, neighbor) -> None or a reason`` after each chunk;
+        a reason ends the run (e.g. the model left its range of validity).
       energy_kwargs: traced parameters passed to the energy function.
     """
     if max_steps < 0:
@@ -250,7 +255,8 @@ class Equilibrator:
     if on_chunk is not None:
       on_chunk(0, position, F, e)
     bar = _progress(max_steps, progress if max_steps > 10 * chunk else False)
-    while steps < max_steps and not max_force <= self.force_tol:
+    stop_reason = None
+    while steps < max_steps and not max_force <= self.force_tol and stop_reason is None:
       budget = min(chunk, max_steps - steps)
       new_state, new_nbr, k, maxf, hist, e = self._run_chunk(state, neighbor, budget, kw)
       if self.neighbor_fn is not None and bool(new_nbr.did_buffer_overflow):
@@ -277,6 +283,8 @@ class Equilibrator:
       records.append(rows)
       if on_chunk is not None:
         on_chunk(steps, position, F, e)
+      if stop_fn is not None:
+        stop_reason = stop_fn(position, neighbor)
       if bar is not None:
         bar.update(k)
         bar.set_postfix(max_force=f'{max_force:.2e}')
@@ -285,7 +293,7 @@ class Equilibrator:
     table = np.concatenate(records)
     history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
     return Result(position, bool(max_force <= self.force_tol), steps, max_force, e,
-                  history, neighbor, reallocations)
+                  history, neighbor, reallocations, stop_reason)
 
 
 def equilibrate(energy_fn: Callable, shift_fn: Callable, R, radii, free=None,

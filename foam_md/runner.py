@@ -77,6 +77,22 @@ def scene_from_config(cfg: dict, liquid_fraction=None) -> Scene:
   return Scene(positions, radii, box, model, externals, fixed, eq['neighbor_list'], eq['skin'])
 
 
+def _prerelax(scene, cfg):
+  """Relax with Durian springs first where the start is far from any
+  Morse-Witten state (random packings overlap deeply; the many-body model has
+  no solution there). ``prerelax = "auto"`` does it for random packings."""
+  wanted = cfg['equilibrate']['prerelax']
+  if wanted == 'auto':
+    wanted = cfg['structure']['kind'] == 'random'
+  if not wanted or scene.model.name != 'morse_witten':
+    return None
+  durian = Scene(scene.positions, scene.radii, scene.space.box, Model('durian'),
+                 scene.externals, ~scene.free, scene.uses_neighbor_list, scene.skin)
+  result = durian.equilibrate(force_tol=1e-8, max_steps=cfg['equilibrate']['max_steps'])
+  scene.positions = np.asarray(result.position)
+  return result
+
+
 def _equilibrate(scene, cfg, writer, **energy_kwargs):
   eq = cfg['equilibrate']
   frame_every = cfg['output']['frame_every']
@@ -92,6 +108,7 @@ def _equilibrate(scene, cfg, writer, **energy_kwargs):
 def _point(scene, result, **energy_kwargs):
   report = scene.analyse(result.position, result.neighbor, **energy_kwargs)
   report.update(converged=result.converged, steps=result.steps, max_force=result.max_force,
+                stop_reason=result.stop_reason,
                 positions=np.asarray(result.position).tolist(),
                 neighbor_reallocations=result.reallocations)
   return report
@@ -113,6 +130,9 @@ def run_config(cfg: dict, out_dir, overwrite: bool = False, log=print) -> dict:
     if scene is None or parameter == 'liquid_fraction':
       scene = scene_from_config(cfg, value if parameter == 'liquid_fraction' else None)
       timings.setdefault('structure', time.perf_counter() - t)
+      pre = _prerelax(scene, cfg)
+      if pre is not None:
+        log(f'pre-relaxed with Durian springs: {pre.steps} steps, max force {pre.max_force:.2e}')
     if cfg['output']['trajectory']:
       if writer is None:
         writer = outputs.TrajectoryWriter(out / 'trajectory.extxyz', scene.to_atoms())

@@ -31,6 +31,10 @@ from foam_md.walls import Wall, check_inside, wall_arrays
 # Above this many bubbles a neighbour list beats all pairs (and keeps the
 # Morse-Witten slot table small).
 ALL_PAIRS_MAX = 64
+# FIRE / overdamped time step: Morse-Witten contacts are 2-7 times stiffer than
+# Durian springs (k_D = 1/2) at forces 0.01-0.6, so dt_max = 4 dt = 0.4 lets
+# FIRE overshoot into states without a Morse-Witten solution.
+DEFAULT_DT = {'durian': 0.1, 'morse_witten': 0.05}
 
 
 @dataclass(frozen=True)
@@ -40,7 +44,8 @@ class Model:
   Attributes:
     name: ``'durian'`` or ``'morse_witten'``.
     k, alpha: Durian spring constant and exponent (energy (k/alpha) delta^alpha).
-    margin: Morse-Witten candidate margin (gap below margin (R_i + R_j)/2).
+    margin: Morse-Witten candidate margin (gap below margin (R_i + R_j)/2);
+      at forces ~0.6 bulging bubbles touch across gaps of ~0.1.
     tol: Morse-Witten residual tolerance (default 1e-12 in float64).
     max_iterations: Morse-Witten Newton iteration bound.
     force_threshold: contacts above this force are reported as outside the
@@ -49,7 +54,7 @@ class Model:
   name: str = 'durian'
   k: float = 0.5
   alpha: float = 2.0
-  margin: float = 0.1
+  margin: float = 0.2
   tol: Optional[float] = None
   max_iterations: int = 50
   force_threshold: float = 0.5
@@ -238,10 +243,22 @@ class Scene:
   def equilibrate(self, positions=None, method='fire', force_tol=None, max_steps=100_000,
                   chunk=500, dt=None, step=None, on_chunk=None, progress=None, **energy_kwargs):
     """Run the minimiser from ``positions`` (default: the scene's) and return
-    its :class:`~foam_md.equilibrate.Result`."""
+    its :class:`~foam_md.equilibrate.Result`. ``dt`` defaults to
+    ``DEFAULT_DT[model]``; a Morse-Witten run stops (``stop_reason``) at the
+    end of a chunk where the contact solve is no longer valid."""
+    if dt is None and method in ('fire', 'overdamped'):
+      dt = DEFAULT_DT[self.model.name]
     eq = self.equilibrator(method, force_tol, chunk, dt, step)
     R = jnp.asarray(self.positions if positions is None else positions)
-    return eq.run(R, max_steps, on_chunk=on_chunk, progress=progress, **energy_kwargs)
+    stop_fn = None
+    if self.model.name == 'morse_witten':
+      def stop_fn(R, neighbor):
+        # the minimiser cannot help once the contact equations lost their solution
+        sol = self.evaluate(R, neighbor, **energy_kwargs)[3]
+        return None if sol.valid else 'left the Morse-Witten range: ' + _validity(
+            sol, self.radii, self.model)['validity_reason']
+    return eq.run(R, max_steps, on_chunk=on_chunk, progress=progress, stop_fn=stop_fn,
+                  **energy_kwargs)
 
   # -- analysis -------------------------------------------------------------
 
