@@ -1,4 +1,4 @@
-"""Command line: ``foam-md run | render | plot``.
+"""Command line: ``foam-md run | render | export | plot``.
 
 Errors in the input print one line (``foam-md: error: ...``) and exit with
 status 2, without a traceback. Heavy modules are imported only by the command
@@ -52,6 +52,14 @@ def _render(args):
   return 0
 
 
+def _export(args):
+  from foam_md import render, shapes
+  path = shapes.export_scene(render.load_scene(args.source), args.out, overwrite=args.force,
+                             subdivisions=args.subdivisions, capped=not args.uncapped)
+  print(f'wrote {path}')
+  return 0
+
+
 def _plot(args):
   from foam_md import plots
   paths = plots.plot_run(args.run_dir, args.out, overwrite=args.force)
@@ -76,6 +84,13 @@ def parser():
   ren.add_argument('--uncapped', action='store_true', help='raw singular Morse-Witten shapes')
   ren.add_argument('--force', action='store_true', help='overwrite the picture')
   ren.set_defaults(func=_render)
+  exp = sub.add_parser('export', help='bubble meshes of a run as PLY, OBJ, glTF or GLB')
+  exp.add_argument('source', help='results.json, a run directory, or an .extxyz trajectory')
+  exp.add_argument('--out', required=True, help='mesh file (.ply, .obj, .gltf, .glb)')
+  exp.add_argument('--subdivisions', type=int, default=4, help='icosphere subdivisions per bubble')
+  exp.add_argument('--uncapped', action='store_true', help='raw singular Morse-Witten shapes')
+  exp.add_argument('--force', action='store_true', help='overwrite the file')
+  exp.set_defaults(func=_export)
   plo = sub.add_parser('plot', help='convergence and structure plots of a run directory')
   plo.add_argument('run_dir')
   plo.add_argument('--out', help='directory for the plots (default: the run directory)')
