@@ -45,7 +45,6 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jax.scipy.sparse.linalg import cg
 from jax_md import dataclasses, partition
 
 from foam_md import contacts as contacts_lib
@@ -111,6 +110,23 @@ class Slots:
   overflow: jnp.ndarray
 
 
+def _group_by_bubble(bubble, n):
+  """``(order, key)``: a stable argsort of ``bubble`` ``[m]`` (values in
+  ``[0, n]``) and the sorted values. XLA's CPU sort of one integer array is
+  several times faster than its stable key-value argsort, so where the index
+  fits beside the key in one integer (always with 64-bit types, and in 32 bits
+  for small systems) we sort ``bubble * m + index``, which breaks ties by index
+  exactly as a stable argsort does."""
+  m = bubble.shape[0]
+  wide = jax.dtypes.canonicalize_dtype(jnp.int64) == jnp.int64  # False without x64
+  if wide or (n + 1) * m < 2 ** 31:
+    dtype = jnp.int64 if wide else jnp.int32
+    packed = jnp.sort(bubble.astype(dtype) * m + jnp.arange(m, dtype=dtype))
+    return (packed % m).astype(jnp.int32), (packed // m).astype(jnp.int32)
+  order = jnp.argsort(bubble, stable=True)
+  return order, bubble[order]
+
+
 def build_slots(con: contacts_lib.Contacts, n: int, k: int) -> Slots:
   """Assign every candidate contact a slot in the rows of its bubble(s)."""
   c = con.i.shape[0]
@@ -118,11 +134,12 @@ def build_slots(con: contacts_lib.Contacts, n: int, k: int) -> Slots:
   bubble = jnp.concatenate([jnp.where(con.mask, con.i, n), jnp.where(pair, con.j, n)])
   which = jnp.concatenate([jnp.arange(c, dtype=jnp.int32)] * 2)
   sign = jnp.concatenate([jnp.ones(c, jnp.int32), -jnp.ones(c, jnp.int32)])
-  order = jnp.argsort(bubble, stable=True)
-  key = bubble[order]
-  rank = jnp.arange(2 * c) - jnp.searchsorted(key, key, side='left')
+  order, key = _group_by_bubble(bubble, n)
+  # rank within the bubble's group: position minus the group's start
+  counts = jnp.zeros(n + 1, jnp.int32).at[key].add(1)
+  rank = jnp.arange(2 * c, dtype=jnp.int32) - (jnp.cumsum(counts) - counts)[key]
   overflow = jnp.any((rank >= k) & (key < n))
-  slot = jnp.zeros(2 * c, jnp.int32).at[order].set(rank.astype(jnp.int32))
+  slot = jnp.zeros(2 * c, jnp.int32).at[order].set(rank)
   rows = jnp.where(key < n, key, n + 1)  # n + 1 is out of range: dropped
   table = jnp.full((n, k), c, jnp.int32).at[rows, rank].set(which[order], mode='drop')
   signs = jnp.zeros((n, k), jnp.int32).at[rows, rank].set(sign[order], mode='drop')
@@ -187,6 +204,15 @@ class _Problem:
     self.G = jnp.where(use, green(cos), 0.)
     self.f_cap = CONVEXITY_LIMIT * (1. - 1e-6) * jnp.minimum(self.R_i, self.R_j)
 
+  def stopped(self):
+    """The same problem with every array under ``stop_gradient`` (for the
+    solve inside a differentiated energy: it shares the Green's function
+    table instead of computing it twice)."""
+    other = object.__new__(_Problem)
+    for name, value in self.__dict__.items():
+      setattr(other, name, jax.tree_util.tree_map(jax.lax.stop_gradient, value))
+    return other
+
   def coupling(self, f):
     """``[n, k]``: sum over the bubble's other contacts of G f."""
     f_pad = jnp.concatenate([f, jnp.zeros(1, f.dtype)])
@@ -242,6 +268,32 @@ class _Problem:
     return jnp.where(self.con.mask, jnp.minimum(f, 0.5 * self.f_cap), 0.)
 
 
+def _pcg(matvec, b, inv_diag, tol, atol, maxiter):
+  """Jacobi-preconditioned conjugate gradients from ``x = 0`` until
+  ``|r| <= max(tol |b|, atol)`` (2-norms); returns ``(x, iterations)``."""
+  stop = jnp.maximum(tol ** 2 * jnp.vdot(b, b), atol ** 2)
+  z = inv_diag * b
+
+  def cond(state):
+    _, r, _, _, _, k = state
+    return (jnp.vdot(r, r) > stop) & (k < maxiter)
+
+  def body(state):
+    x, r, z, p, rz, k = state
+    Ap = matvec(p)
+    alpha = rz / jnp.vdot(p, Ap)
+    x = x + alpha * p
+    r = r - alpha * Ap
+    z = inv_diag * r
+    rz_new = jnp.vdot(r, z)
+    p = z + (rz_new / rz) * p
+    return x, r, z, p, rz_new, k + 1
+
+  state = (jnp.zeros_like(b), b, z, z, jnp.vdot(b, z), jnp.zeros((), jnp.int32))
+  x, *_, k = lax.while_loop(cond, body, state)
+  return x, k
+
+
 def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
   mask, cap = problem.con.mask, problem.f_cap
   eps = jnp.finfo(f0.dtype).eps
@@ -250,11 +302,11 @@ def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
     return jnp.where(mask, f - jnp.clip(f - g, 0., cap), 0.)
 
   def cond(state):
-    f, g, it, neg = state
+    f, g, it, neg, _ = state
     return (jnp.max(jnp.abs(projected_residual(f, g))) > tol) & (it < max_iterations)
 
   def body(state):
-    f, g, it, neg = state
+    f, g, it, neg, n_cg = state
     # free variables: positive forces, or zero forces that want to grow;
     # forces at the cap that want to grow stay there
     free = mask & ((f > 0) | (g < 0)) & ~((f >= cap) & (g < 0))
@@ -263,7 +315,12 @@ def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
     def matvec(v):
       return jnp.where(free, problem.hvp(h_diag, jnp.where(free, v, 0.)), v)
     rhs = jnp.where(free, -g, 0.)
-    d, _ = cg(matvec, rhs, M=lambda v: v / h_diag, tol=1e-14, maxiter=cg_iterations)
+    # inexact Newton: CG only as far as the step needs (relative residual
+    # min(0.01, |g| / 100) keeps the outer convergence quadratic), and never
+    # below a thousandth of the final tolerance
+    g_max = jnp.max(jnp.abs(projected_residual(f, g)))
+    d, k_cg = _pcg(matvec, rhs, 1. / h_diag, jnp.clip(0.01 * g_max, 1e-14, 0.01),
+                   1e-3 * tol, cg_iterations)
     curvature = jnp.vdot(d, matvec(d))
     bad = ~(curvature > 0) | ~jnp.all(jnp.isfinite(d)) | ~(jnp.vdot(g, d) < 0)
     d = jnp.where(bad, rhs / h_diag, d)
@@ -280,11 +337,12 @@ def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
       ok = problem.value(f_new) <= phi0 + 1e-4 * jnp.vdot(g, f_new - f) + slack
       return t * 0.5, f_new, ok, k + 1
     _, f_new, _, _ = lax.while_loop(ls_cond, ls_body, (jnp.ones((), f.dtype), f, False, 0))
-    return f_new, problem.grad(f_new), it + 1, neg | bad & (curvature <= 0)
+    return f_new, problem.grad(f_new), it + 1, neg | bad & (curvature <= 0), n_cg + k_cg
 
-  state = (f0, problem.grad(f0), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-  f, g, it, neg = lax.while_loop(cond, body, state)
-  return f, projected_residual(f, g), it, neg
+  zero = jnp.zeros((), jnp.int32)
+  state = (f0, problem.grad(f0), zero, jnp.zeros((), bool), zero)
+  f, g, it, neg, n_cg = lax.while_loop(cond, body, state)
+  return f, projected_residual(f, g), it, neg, n_cg
 
 
 def _check_radii(radii):
@@ -312,12 +370,16 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
           con, contacts_lib.wall_contacts(R, radii, normals, offsets, margin=margin))
     return con
 
+  def solve_problem(problem, f_init):
+    con = problem.con
+    f0 = problem.initial_guess() if f_init is None else jnp.where(
+        con.mask, jnp.clip(f_init, 0., problem.f_cap), 0.)
+    return _solve(problem, f0, tol, max_iterations, cg_iterations)
+
   def solve_geometry(con, f_init):
     slots = build_slots(con, n, max_contacts)
     problem = _Problem(con, slots, radii)
-    f0 = problem.initial_guess() if f_init is None else jnp.where(
-        con.mask, jnp.clip(f_init, 0., problem.f_cap), 0.)
-    f, residual, it, neg = _solve(problem, f0, tol, max_iterations, cg_iterations)
+    f, residual, it, neg, _ = solve_problem(problem, f_init)
     return problem, slots, f, residual, it, neg
 
   def solve_fn(R, neighbor=None, f_init=None, **kwargs) -> Solution:
@@ -337,10 +399,11 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
 
   def energy_fn(R, neighbor=None, f_init=None, **kwargs):
     con = geometry(R, neighbor, **kwargs)
-    fixed = jax.lax.stop_gradient(con)
-    _, slots, f, _, _, _ = solve_geometry(fixed, f_init)
+    slots = build_slots(jax.lax.stop_gradient(con), n, max_contacts)
+    problem = _Problem(con, slots, radii)
+    f = solve_problem(problem.stopped(), f_init)[0]
     # envelope theorem: differentiate Phi at the fixed optimal forces
-    return -_Problem(con, slots, radii).value(jax.lax.stop_gradient(f))
+    return -problem.value(jax.lax.stop_gradient(f))
 
   return solve_fn, energy_fn
 
