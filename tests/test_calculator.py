@@ -1,0 +1,49 @@
+"""The ASE calculator: ASE's optimisers and constraints on foam_md energies."""
+import numpy as np
+import pytest
+from ase.calculators.fd import calculate_numerical_forces
+from ase.constraints import FixAtoms
+from ase.optimize import BFGS
+
+from foam_md import structures
+from foam_md.calculator import FoamCalculator
+from foam_md.scene import HarmonicCage, Model, Scene
+
+
+@pytest.fixture(scope='module')
+def mw_calculator():
+  return FoamCalculator(Model('morse_witten'))
+
+
+def test_forces_are_minus_the_energy_gradient(mw_calculator):
+  atoms = structures.fcc_cluster(0.2)
+  atoms.positions += np.random.default_rng(1).normal(scale=0.02, size=atoms.positions.shape)
+  atoms.calc = mw_calculator
+  np.testing.assert_allclose(atoms.get_forces(), calculate_numerical_forces(atoms, eps=1e-5), atol=1e-8)
+  assert mw_calculator.results['valid']
+
+
+def test_ase_bfgs_with_fixatoms_matches_the_foam_md_minimiser(mw_calculator):
+  atoms = structures.fcc_cluster(0.2)
+  atoms.positions[0] += [0.08, 0.05, -0.03]
+  start = atoms.positions.copy()
+  atoms.set_constraint(FixAtoms(indices=range(1, 13)))
+  atoms.calc = mw_calculator
+  BFGS(atoms, logfile=None).run(fmax=1e-10, steps=200)
+  np.testing.assert_array_equal(atoms.positions[1:], start[1:])
+  np.testing.assert_allclose(atoms.positions[0], 0., atol=1e-9)
+  reference = Scene(start, 1.0, model=Model('morse_witten'), fixed='outer').equilibrate()
+  assert atoms.get_potential_energy() == pytest.approx(reference.energy, rel=1e-12)
+
+
+def test_externals_and_periodic_cells():
+  atoms = structures.fcc_crystal(0.2, (2, 2, 2))
+  atoms.calc = FoamCalculator(Model('durian'))
+  d = structures.nn_distance(0.2)
+  # 6 contacts per bubble, each (k/2) delta^2
+  assert atoms.get_potential_energy() == pytest.approx(32 * 6 * 0.25 * (2 - d) ** 2, rel=1e-12)
+  assert np.abs(atoms.get_forces()).max() < 1e-12
+  pair = structures.bubble_pair(2.0)
+  pair.calc = FoamCalculator(Model('durian'), externals=[HarmonicCage(r0=0.5)])
+  # both bubbles at r = 1: the cage stretch is 0.5 each, no overlap
+  assert pair.get_potential_energy() == pytest.approx(2 * 0.5 ** 2, rel=1e-14)
