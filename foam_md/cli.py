@@ -67,6 +67,19 @@ def _plot(args):
   return 0
 
 
+def _mesh_command(sub, name, help, out_help, subdivisions, func):
+  """A subcommand that builds bubble meshes from a run (render, export)."""
+  cmd = sub.add_parser(name, help=help)
+  cmd.add_argument('source', help='results.json, a run directory, or an .extxyz trajectory')
+  cmd.add_argument('--out', required=True, help=out_help)
+  cmd.add_argument('--subdivisions', type=int, default=subdivisions,
+                   help='icosphere subdivisions per bubble')
+  cmd.add_argument('--uncapped', action='store_true', help='raw singular Morse-Witten shapes')
+  cmd.add_argument('--force', action='store_true', help='overwrite the file')
+  cmd.set_defaults(func=func)
+  return cmd
+
+
 def parser():
   p = argparse.ArgumentParser(prog='foam-md', description='Wet foams on jax-md.')
   sub = p.add_subparsers(dest='command', required=True)
@@ -76,21 +89,11 @@ def parser():
   run.add_argument('--force', action='store_true', help='overwrite outputs already there')
   run.add_argument('--quiet', action='store_true', help='print nothing but errors')
   run.set_defaults(func=_run)
-  ren = sub.add_parser('render', help='draw the bubbles of a results.json or trajectory')
-  ren.add_argument('source', help='results.json, a run directory, or an .extxyz trajectory')
-  ren.add_argument('--out', required=True, help='picture file (.png)')
+  ren = _mesh_command(sub, 'render', 'draw the bubbles of a results.json or trajectory',
+                      'picture file (.png)', 3, _render)
   ren.add_argument('--backend', default='auto', choices=('auto', 'pyvista', 'matplotlib'))
-  ren.add_argument('--subdivisions', type=int, default=3, help='icosphere subdivisions per bubble')
-  ren.add_argument('--uncapped', action='store_true', help='raw singular Morse-Witten shapes')
-  ren.add_argument('--force', action='store_true', help='overwrite the picture')
-  ren.set_defaults(func=_render)
-  exp = sub.add_parser('export', help='bubble meshes of a run as PLY, OBJ, glTF or GLB')
-  exp.add_argument('source', help='results.json, a run directory, or an .extxyz trajectory')
-  exp.add_argument('--out', required=True, help='mesh file (.ply, .obj, .gltf, .glb)')
-  exp.add_argument('--subdivisions', type=int, default=4, help='icosphere subdivisions per bubble')
-  exp.add_argument('--uncapped', action='store_true', help='raw singular Morse-Witten shapes')
-  exp.add_argument('--force', action='store_true', help='overwrite the file')
-  exp.set_defaults(func=_export)
+  _mesh_command(sub, 'export', 'bubble meshes of a run as PLY, OBJ, glTF or GLB',
+                'mesh file (.ply, .obj, .gltf, .glb)', 4, _export)
   plo = sub.add_parser('plot', help='convergence and structure plots of a run directory')
   plo.add_argument('run_dir')
   plo.add_argument('--out', help='directory for the plots (default: the run directory)')
