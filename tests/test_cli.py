@@ -149,3 +149,34 @@ def test_original_study_cell_scenes_converge_to_the_centre(tmp_path, capsys, nam
   assert results['max_force'] < 1e-10
   # by symmetry the central bubble returns to the origin
   np.testing.assert_allclose(results['positions'][0], 0., atol=1e-9)
+
+
+def test_render_plot_and_export_commands(tmp_path, capsys):
+  path = _write(tmp_path, PAIR.replace('name = "durian"', 'name = "morse_witten"'))
+  run = tmp_path / 'run'
+  assert _run(['run', str(path), '--out', str(run), '--quiet'], capsys)[0] == 0
+  code, out, err = _run(['render', str(run), '--out', str(tmp_path / 'pair.png'),
+                         '--backend', 'matplotlib', '--subdivisions', '2'], capsys)
+  assert code == 0, err
+  import matplotlib.image
+  picture = matplotlib.image.imread(tmp_path / 'pair.png')
+  assert picture.shape[0] > 100 and picture[..., :3].std() > 0.02
+  code, out, err = _run(['plot', str(run)], capsys)
+  assert code == 0, err
+  assert (run / 'convergence.png').stat().st_size > 0
+  code, out, err = _run(['export', str(run), '--out', str(tmp_path / 'pair.glb')], capsys)
+  assert code == 0, err
+  import trimesh
+  assert sorted(trimesh.load(tmp_path / 'pair.glb').geometry) == ['bubble_0', 'bubble_1']
+  # errors: one line, status 2, nothing overwritten
+  before = (tmp_path / 'pair.png').read_bytes()
+  for argv, message in ((['render', str(run), '--out', str(tmp_path / 'pair.png')], 'file exists'),
+                        (['render', str(tmp_path / 'missing.json'), '--out', str(tmp_path / 'm.png')],
+                         'file missing'),
+                        (['render', str(path), '--out', str(tmp_path / 'c.png')],
+                         'not a results.json or trajectory'),
+                        (['export', str(run), '--out', str(tmp_path / 'pair.stl')],
+                         'unknown export format')):
+    code, _, err = _run(argv, capsys)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+  assert (tmp_path / 'pair.png').read_bytes() == before
