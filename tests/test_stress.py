@@ -1,0 +1,327 @@
+"""Stress tests: edge cases of the contact solve (touching, vanishing and huge
+overlaps, extreme radius ratios, float32) and random configurations from
+hypothesis. Whatever the input, energies, gradients and forces must be finite
+and a state the model cannot describe must be flagged (``valid`` False).
+
+Each system is jitted once per module; hypothesis reuses one compiled function
+with fixed shapes.
+"""
+import numpy as np
+import pytest
+import jax
+import jax.numpy as jnp
+from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+from scipy.optimize import brentq
+from scipy.special import lambertw
+
+from foam_md import durian, morse_witten as mw, space, structures
+
+PI = np.pi
+FREE = space.free_space()
+FLAGS = ('at_limit', 'negative_curvature', 'overflow', 'edge_force')
+
+
+def lambert_single(x, R=1.):
+  """physics.md result 1: f with (f/4pi)(5/6 + ln(f/8piR)) = x."""
+  return np.real(4 * PI * x / lambertw(np.exp(5 / 6) * x / (2 * R), -1))
+
+
+def x_self(f, R):
+  return f / (24 * PI) * (5 + 6 * np.log(f / (8 * PI * R)))
+
+
+def analysis(energy_fn, solve_fn):
+  def run(R):
+    e, g = jax.value_and_grad(energy_fn)(R)
+    return solve_fn(R), e, g
+  return jax.jit(run)
+
+
+def assert_all_finite(sol, e, g):
+  assert np.isfinite(float(e)), f'energy {float(e)}'
+  assert np.all(np.isfinite(np.asarray(g))), 'gradient not finite'
+  for name in ('force', 'bubble_energy', 'max_residual', 'residual', 'x_i', 'x_j'):
+    a = np.asarray(getattr(sol, name))
+    bad = ~np.isfinite(a)
+    assert not bad.any(), (f'{name}: {bad.sum()} of {bad.size} entries not finite '
+                           f'({np.sum(bad & np.asarray(sol.contacts.mask)) if a.ndim else 0} '
+                           f'of them candidate contacts)')
+
+
+def assert_flags_consistent(sol):
+  failed = bool(~sol.converged) or any(bool(getattr(sol, k)) for k in FLAGS)
+  assert bool(sol.valid) == (not failed)
+
+
+def pair_positions(d, axis=(0.6, 0., 0.8)):
+  axis = np.asarray(axis)
+  return jnp.asarray(np.stack([-0.5 * d * axis, 0.5 * d * axis]))
+
+
+@pytest.fixture(scope='module')
+def pair_run():
+  return analysis(*mw.morse_witten(FREE.displacement, np.ones(2)))
+
+
+# ------------------------------------------------------------- touching
+def test_touching_bubbles(pair_run):
+  for d in (2., 2. + 1e-12, 2. + 1e-6):
+    sol, e, g = pair_run(pair_positions(d, axis=(1., 0., 0.)))
+    assert_all_finite(sol, e, g)
+    assert bool(sol.valid) and bool(sol.contacts.mask[0])
+    assert float(sol.force[0]) == 0. and float(e) == 0.
+    assert np.max(np.abs(np.asarray(g))) == 0.
+  # Durian, harmonic and Hertz: zero force and a finite gradient at contact
+  for alpha in (2., 2.5):
+    energy = durian.durian(FREE.displacement, np.ones(2), alpha=alpha)
+    e, g = jax.value_and_grad(energy)(pair_positions(2.))
+    assert float(e) == 0. and np.all(np.isfinite(np.asarray(g)))
+    assert np.max(np.abs(np.asarray(g))) == 0.
+
+
+def test_force_vanishes_continuously(pair_run):
+  # overlap -> 0+: f -> 0 along the Lambert W law (x = -delta/2 per bubble)
+  deltas = np.concatenate([10. ** -np.arange(1., 15.), [0., -1e-12, -1e-3, -0.05, -0.2]])
+  forces = []
+  for delta in deltas:
+    sol, e, g = pair_run(pair_positions(2. - delta))
+    assert_all_finite(sol, e, g)
+    assert bool(sol.valid), (delta, {k: bool(getattr(sol, k)) for k in FLAGS})
+    f = float(sol.force[0])
+    f_law = lambert_single(-delta / 2) if delta > 0 else 0.
+    # the solver guarantees |x_i + x_j + delta| <= 1e-12, i.e. |df| <~ 1e-13
+    assert abs(f - f_law) <= 1e-9 * f_law + 1e-12, (delta, f, f_law)
+    # the gradient is the contact force along the centre line, equal and opposite
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(g), axis=1), f, rtol=1e-9,
+                               atol=1e-12)
+    assert float(e) >= 0.
+    forces.append(f)
+  forces = np.array(forces)
+  positive = deltas > 0
+  assert np.all(np.diff(forces[positive]) <= 0)      # decreasing with the overlap
+  assert forces[positive][-1] < 1e-12 and np.all(forces[~positive] == 0.)
+  # where the residual tolerance is negligible the law holds to 1e-9 relative
+  big = deltas >= 1e-2
+  np.testing.assert_allclose(forces[big], [lambert_single(-d / 2) for d in deltas[big]],
+                             rtol=1e-9)
+
+
+def test_nearly_coincident_bubbles(pair_run):
+  for d in (0., 1e-12, 1e-9, 1e-6, 1e-3, 0.3):
+    sol, e, g = pair_run(pair_positions(d))
+    assert_all_finite(sol, e, g)
+    assert not bool(sol.valid) and bool(sol.at_limit), d
+    assert_flags_consistent(sol)
+    assert 0. < float(sol.force[0]) <= mw.CONVEXITY_LIMIT
+
+
+# --------------------------------------------------------- radius ratios
+# one compiled system for both tests: pair (0, 1) is 1:10, pair (2, 3) is 10:1,
+# bubble 4 is small (0.1); a floor at z = 0. Bubbles not in use are parked far
+# above the floor and far from each other.
+RATIO_RADII = np.array([1., 10., 10., 1., 0.1])
+PARKED = np.array([[0., 0., 100.], [100., 0., 100.], [200., 0., 100.], [300., 0., 100.],
+                   [400., 0., 100.]])
+
+
+@pytest.fixture(scope='module')
+def ratio_run():
+  from foam_md.walls import Wall
+  return analysis(*mw.morse_witten(FREE.displacement, RATIO_RADII,
+                                   walls=[Wall((0., 0., 1.), 0.)]))
+
+
+def ratio_positions(delta):
+  # bubble 0 (R=1) left of bubble 1 (R=10); bubbles 2 (R=10), 3 (R=1) 100 away
+  d = 11. - delta
+  R = PARKED.copy()
+  R[:4] = [[0., 0., 50.], [d, 0., 50.], [100., 0., 50.], [100. + d, 0., 50.]]
+  return jnp.asarray(R)
+
+
+def unequal_pair_force(delta, R1, R2):
+  """x_self(f; R1) + x_self(f; R2) = -delta (one contact each, body forces balance)."""
+  return brentq(lambda f: x_self(f, R1) + x_self(f, R2) + delta, 1e-300, 3.5, xtol=1e-16,
+                rtol=1e-15)
+
+
+def test_radius_ratio_ten(ratio_run):
+  for delta in (1e-6, 1e-3, 0.01, 0.05, 0.2, 0.4):
+    sol, e, g = ratio_run(ratio_positions(delta))
+    assert_all_finite(sol, e, g)
+    assert bool(sol.valid), delta
+    con = sol.contacts
+    m = np.asarray(con.mask)
+    pairs = list(zip(np.asarray(con.i)[m], np.asarray(con.j)[m]))
+    assert pairs == [(0, 1), (2, 3)]
+    f = np.asarray(sol.force)[m]
+    f_ref = unequal_pair_force(delta, 1., 10.)
+    np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-12)
+    # 1:10 and 10:1 give the same state
+    E = np.asarray(sol.bubble_energy)
+    np.testing.assert_allclose(E[[3, 2]], E[[0, 1]], rtol=1e-9, atol=1e-20)
+    # the big bubble (lower Laplace pressure) gives way more than the small one
+    c = np.flatnonzero(m)[0]
+    x_small, x_big = float(sol.x_i[c]), float(sol.x_j[c])
+    assert x_big < x_small < 0 and abs(x_small + x_big + delta) < 1e-12
+    assert abs(x_small - x_self(f_ref, 1.)) < 1e-9 and abs(x_big - x_self(f_ref, 10.)) < 1e-9
+  # overlaps that the small bubble cannot take: flagged, still finite
+  for delta in (1.5, 3., 8.):
+    sol, e, g = ratio_run(ratio_positions(delta))
+    assert_all_finite(sol, e, g)
+    assert not bool(sol.valid) and bool(sol.at_limit), delta
+
+
+def test_scale_covariance_on_a_wall(ratio_run):
+  # lengths and forces scale with R, energies with R^2: a bubble of radius R
+  # pressed into a wall by R * delta1 carries R * f1(delta1), f1 the unit law
+  on_floor = [4, 0, 1]
+  radii = RATIO_RADII[on_floor]   # 0.1, 1, 10
+  for delta1 in (0.01, 0.05, 0.1, 0.15):
+    R = PARKED.copy()
+    R[on_floor] = [[100. * b, 0., r * (1 - delta1)] for b, r in enumerate(radii)]
+    sol, e, g = ratio_run(jnp.asarray(R))
+    assert_all_finite(sol, e, g)
+    f1 = lambert_single(-delta1)
+    m = np.asarray(sol.contacts.mask)
+    assert np.array_equal(np.asarray(sol.contacts.i)[m], [0, 1, 4])
+    force = np.asarray(sol.force)[m][[2, 0, 1]]
+    # (every bubble is as deformed as a unit bubble with force f1 < 0.7)
+    np.testing.assert_allclose(force, radii * f1, rtol=1e-9)
+    e1 = f1 ** 2 / (8 * PI) * (np.log(8 * PI / f1) - 4 / 3)
+    np.testing.assert_allclose(np.asarray(sol.bubble_energy)[on_floor], radii ** 2 * e1,
+                               rtol=1e-9)
+    assert bool(sol.valid), (delta1, {k: bool(getattr(sol, k)) for k in FLAGS})
+
+
+# --------------------------------------------------------------- float32
+def _fcc_analytic_energy(phi):
+  G = lambda c: -(0.5 + 4 / 3 * c + c * np.log((1 - c) / 2)) / (4 * PI)
+  S = 4 * G(0.5) + 2 * G(0.) + 4 * G(-0.5) + 5 / (24 * PI)
+  x = structures.nn_distance(phi) / 2 - 1
+  f = brentq(lambda f: x_self(f, 1.) - S * f - x, 1e-9, 0.56, xtol=1e-16, rtol=1e-15)
+  return f, 12 * f ** 2 / (8 * PI) * (np.log(8 * PI / f) - 4 / 3) + 6 * S * f ** 2
+
+
+def _float32_run(displacement, radii, R):
+  """Factory, trace and run with x64 switched off. x64 is on for the session
+  and foam_md casts radii with dtype=float (float64 under x64), so float32
+  inputs alone would be promoted to float64 and test nothing."""
+  with jax.enable_x64(False):
+    run = analysis(*mw.morse_witten(displacement, radii))
+    sol, e, g = run(jnp.asarray(R, dtype=jnp.float32))
+    assert e.dtype == jnp.float32 and g.dtype == jnp.float32
+    assert sol.force.dtype == jnp.float32 and sol.x_i.dtype == jnp.float32
+    return jax.tree_util.tree_map(np.asarray, (sol, e, g))
+
+
+def test_float32_fcc_crystal():
+  R, radii, box = structures.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
+  with jax.enable_x64(False):
+    displacement = space.periodic_space(box).displacement
+  sol, e, g = _float32_run(displacement, radii, R)
+  assert np.isfinite(float(e)) and np.all(np.isfinite(g))
+  assert np.all(np.isfinite(sol.force)) and np.all(np.isfinite(sol.bubble_energy))
+  assert bool(sol.valid) and float(sol.max_residual) <= 1e-5
+  f_ref, e_ref = _fcc_analytic_energy(0.2)
+  assert abs(e_ref - 0.0157911486529) < 1e-12   # float64 value of physics.md item 4
+  assert abs(float(e) / len(R) - e_ref) < 1e-4 * e_ref
+  np.testing.assert_allclose(sol.bubble_energy, e_ref, rtol=1e-4)
+  carrying = sol.contacts.mask & (sol.force > 0)
+  assert carrying.sum() == 32 * 6
+  np.testing.assert_allclose(sol.force[carrying], f_ref, rtol=1e-4)
+  assert np.max(np.abs(g)) < 1e-4
+  # no NaN anywhere in the returned state (float64 gives finite values here)
+  assert_all_finite(sol, e, g)
+
+
+def test_float32_open_candidate_contact():
+  # bubbles 0-1 overlap by 0.05; bubbles 0-2 have a gap of 0.05, inside the
+  # candidate margin, so that contact is a candidate with zero force
+  R = np.array([[0., 0., 0.], [1.95, 0., 0.], [-2.05, 0., 0.]])
+  sol, e, g = _float32_run(FREE.displacement, np.ones(3), R)
+  f_ref = lambert_single(-0.025)
+  assert_all_finite(sol, e, g)
+  np.testing.assert_allclose(sol.force[sol.contacts.mask], [f_ref, 0.], rtol=1e-4, atol=1e-6)
+  assert bool(sol.valid), {k: bool(getattr(sol, k)) for k in ('converged',) + FLAGS}
+  assert abs(float(e) - f_ref ** 2 / (4 * PI) * (np.log(8 * PI / f_ref) - 4 / 3)) < 1e-4 * float(e)
+
+
+# ---------------------------------------------------- random configurations
+N_RANDOM = 8
+
+
+@pytest.fixture(scope='module')
+def random_run():
+  energy_fn, solve_fn = mw.morse_witten(FREE.displacement, np.ones(N_RANDOM))
+  return analysis(energy_fn, solve_fn)
+
+
+def reference_gap(R, force_matrix):
+  """-dPhi/df = x_i + x_j + delta for every pair, from the forces, in NumPy
+  (independent of foam_md's contact bookkeeping)."""
+  n = len(R)
+  i, j = np.triu_indices(n, 1)
+  dR = R[j] - R[i]
+  d = np.linalg.norm(dR, axis=1)
+  u = dR / np.where(d > 0, d, 1.)[:, None]
+  f = force_matrix[i, j]
+  x = np.zeros(len(i) * 2)
+  for b in range(n):
+    own = np.flatnonzero((i == b) | (j == b))
+    v = u[own] * np.where(i[own] == b, 1., -1.)[:, None]
+    c = np.clip(v @ v.T, -1, 1)
+    G = -(0.5 + 4 / 3 * c + c * np.log(np.maximum(1 - c, 1e-300) / 2)) / (4 * PI)
+    np.fill_diagonal(G, 0.)
+    fb = f[own]
+    fs = np.where(fb > 0, fb, 1.)
+    xb = np.where(fb > 0, fb / (24 * PI) * (5 + 6 * np.log(fs / (8 * PI))), 0.) - G @ fb
+    x[np.where(i[own] == b, own, own + len(i))] = xb
+  return x[:len(i)] + x[len(i):] + 2. - d, f
+
+
+def force_matrix(sol, n):
+  con = sol.contacts
+  m = np.asarray(con.mask)
+  F = np.zeros((n, n))
+  F[np.asarray(con.i)[m], np.asarray(con.j)[m]] = np.asarray(sol.force)[m]
+  return F
+
+
+CUBE = np.array([[a, b, c] for a in (0., 1.) for b in (0., 1.) for c in (0., 1.)])
+
+
+@settings(max_examples=30, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(jitter=hnp.arrays(np.float64, (N_RANDOM, 3), elements=st.floats(-0.3, 0.3)),
+       spacing=st.one_of(st.floats(1.75, 2.15), st.floats(0., 2.4)),
+       perm=st.permutations(range(N_RANDOM)))
+def test_random_configurations(random_run, jitter, spacing, perm):
+  # a jittered 2x2x2 cube of bubbles: from coincident to barely touching
+  R = CUBE * spacing + jitter
+  sol, e, g = random_run(jnp.asarray(R))
+  assert_all_finite(sol, e, g)
+  assert_flags_consistent(sol)
+  force = np.asarray(sol.force)
+  assert np.all(force >= 0) and np.all(force <= mw.CONVEXITY_LIMIT)
+  assert np.max(np.abs(np.asarray(g).sum(0))) <= 1e-9 * max(1., np.max(np.abs(g)))
+  if bool(sol.valid):
+    assert float(sol.max_residual) <= 1e-12
+    assert float(e) >= 0.
+    assert abs(float(e) - float(np.sum(sol.bubble_energy))) <= 1e-10 * max(float(e), 1e-12)
+    # KKT conditions of the full model, every pair (candidate or not), in NumPy
+    gap, f = reference_gap(R, force_matrix(sol, N_RANDOM))
+    assert np.all(np.abs(gap[f > 0]) <= 1e-11)
+    assert np.all(gap[f == 0] <= 1e-11)
+  # the same foam with the bubbles in another order
+  perm = np.asarray(perm)
+  sol_p, e_p, g_p = random_run(jnp.asarray(R[perm]))
+  assert_all_finite(sol_p, e_p, g_p)
+  assert bool(sol_p.valid) == bool(sol.valid)
+  if bool(sol.valid):
+    assert abs(float(e_p) - float(e)) <= 1e-10 * float(e) + 1e-15
+    np.testing.assert_allclose(np.asarray(sol_p.bubble_energy), np.asarray(sol.bubble_energy)[perm],
+                               rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(g_p), np.asarray(g)[perm], rtol=0,
+                               atol=1e-9 * max(1., np.max(np.abs(g))))
