@@ -16,6 +16,13 @@ energy (only there, to save work), calls ``on_chunk`` (e.g. to write a
 trajectory frame) and advances a progress bar. With a neighbour list the list
 is updated every step; when its buffer overflows, the chunk is redone from the
 last good state with a re-allocated list, so an overflow is never silent.
+
+An energy function may carry ``energy_fn.warm_start = (init_state(R,
+neighbor), energy(R, neighbor, state, **kwargs) -> (energy, state))``: the
+same energy with a state handed from each evaluation to the next. The
+Morse-Witten energies have it (the state is the contact forces, so each step's
+contact solve starts from the last step's forces: a few Newton iterations
+instead of a solve from scratch), and the minimisers here use it.
 """
 import sys
 from dataclasses import dataclass
@@ -100,8 +107,11 @@ def descent(force_fn: Callable, shift_fn: Callable, radii, step: float = 0.1,
 
 def overdamped(force_fn: Callable, shift_fn: Callable, dt: float = 0.1,
                gamma: float = 1.0):
-  """Zero-temperature overdamped dynamics via ``jax_md.simulate.brownian``."""
-  init, apply = simulate.brownian(force_fn, shift_fn, dt, kT=0., gamma=gamma)
+  """Zero-temperature overdamped dynamics via ``jax_md.simulate.brownian``
+  (one force evaluation per step: brownian is handed the force already known
+  at its position)."""
+  init, apply = simulate.brownian(lambda R, _known_force=None, **kwargs: _known_force,
+                                  shift_fn, dt, kT=0., gamma=gamma)
   key = jax.random.PRNGKey(0)
 
   def init_fn(R, **kwargs):
@@ -109,8 +119,8 @@ def overdamped(force_fn: Callable, shift_fn: Callable, dt: float = 0.1,
     return DescentState(s.position, force_fn(s.position, **kwargs)), s
 
   def apply_fn(states, **kwargs):
-    _, s = states
-    s = apply(s, **kwargs)
+    known, s = states
+    s = apply(s, _known_force=known.force, **kwargs)
     return DescentState(s.position, force_fn(s.position, **kwargs)), s
   return init_fn, apply_fn
 
@@ -130,6 +140,120 @@ def minimizer(method: str, force_fn: Callable, shift_fn: Callable, radii,
     init_fn, apply_fn = overdamped(force_fn, shift_fn, dt=dt or 0.1)
     return init_fn, apply_fn, lambda s: (s[0].position, s[0].force)
   raise FoamInputError(f"unknown equilibration method {method!r}; use one of {', '.join(METHODS)}")
+
+
+def _fire_with_state(force_fn, shift_fn, dt_start=0.1, dt_max=0.4, n_min=5, f_inc=1.1,
+                     f_dec=0.5, alpha_start=0.1, f_alpha=0.99):
+  """jax-md's FIRE (``minimize.fire_descent``: the same velocity-Verlet step
+  and FIRE update, operation by operation) for ``force_fn(R, state, **kwargs)
+  -> (F, state)``. States are ``(FireDescentState, energy state)``."""
+  from jax_md import util
+  dt_start, dt_max, n_min, f_inc, f_dec, alpha_start, f_alpha = util.static_cast(
+      dt_start, dt_max, n_min, f_inc, f_dec, alpha_start, f_alpha)
+
+  def init_fn(R, warm, **kwargs):
+    F, warm = force_fn(R, warm, **kwargs)
+    mass = 1.0
+    return minimize.FireDescentState(R, jnp.zeros_like(R), F, mass, dt_start, alpha_start,
+                                     jnp.zeros((), jnp.int32)), warm
+
+  def apply_fn(states, **kwargs):
+    state, warm = states
+    R, P, F, M, dt, alpha, n_pos = dataclasses.unpack(state)
+    # simulate.velocity_verlet
+    dt_vv = util.f32(dt)
+    dt_2 = util.f32(dt_vv / 2)
+    P = P + dt_2 * F
+    R = shift_fn(R, dt_vv * P / M, **kwargs)
+    F, warm = force_fn(R, warm, **kwargs)
+    P = P + dt_2 * F
+    # minimize.fire_descent
+    F_norm = jnp.sqrt(jnp.sum(F ** 2) + 1e-6)
+    P_norm = jnp.sqrt(jnp.sum(P ** 2))
+    F_dot_P = jnp.sum(F * P)
+    P = P + alpha * (F * P_norm / F_norm - P)
+    n_pos = jnp.where(F_dot_P >= 0, n_pos + 1, 0)
+    dt_choice = jnp.array([dt * f_inc, dt_max])
+    dt = jnp.where(F_dot_P > 0, jnp.where(n_pos > n_min, jnp.min(dt_choice), dt), dt)
+    dt = jnp.where(F_dot_P < 0, dt * f_dec, dt)
+    alpha = jnp.where(F_dot_P > 0, jnp.where(n_pos > n_min, alpha * f_alpha, alpha), alpha)
+    alpha = jnp.where(F_dot_P < 0, alpha_start, alpha)
+    P = (F_dot_P >= 0) * P
+    return minimize.FireDescentState(R, P, F, M, dt, alpha, n_pos), warm
+  return init_fn, apply_fn
+
+
+def _warm_start_minimizer(method, warm_start, free, shift_fn, radii, dt, step, use_nbr):
+  """The minimiser of ``method`` for an energy that carries a state from one
+  evaluation to the next (``energy_fn.warm_start``, e.g. the Morse-Witten
+  contact forces, so that each contact solve starts from the last one): the
+  same steps as :func:`minimizer`, with the state threaded through. Returns
+  ``(init_fn, apply_fn, observe, energy_of, rewarm)`` on states
+  ``(minimiser state, energy state)``."""
+  init_state, energy_state = warm_start
+  free = jnp.asarray(free)[:, None]
+
+  def energy_s(R, neighbor, warm, **kwargs):
+    return energy_state(R, neighbor if use_nbr else None, warm, **kwargs)
+
+  def force_fn(R, warm, neighbor=None, **kwargs):
+    grad, warm = jax.grad(lambda R: energy_s(R, neighbor, warm, **kwargs), has_aux=True)(R)
+    return jnp.where(free, -grad, 0.), warm
+
+  if method == 'fire':
+    m_init, m_apply = _fire_with_state(force_fn, shift_fn, dt_start=dt or 0.1,
+                                       dt_max=4 * (dt or 0.1))
+  elif method == 'descent':
+    cap = 0.1 * jnp.asarray(radii)[:, None]
+    factor = step or 0.1
+
+    def m_init(R, warm, **kwargs):
+      F, warm = force_fn(R, warm, **kwargs)
+      return DescentState(R, F), warm
+
+    def m_apply(states, **kwargs):
+      # as descent()
+      (state, warm) = states
+      F = state.force
+      norm = jnp.linalg.norm(F, axis=1, keepdims=True)
+      move = factor * F * jnp.minimum(1., cap / jnp.maximum(factor * norm, 1e-300))
+      R = shift_fn(state.position, move)
+      F, warm = force_fn(R, warm, **kwargs)
+      return DescentState(R, F), warm
+  elif method == 'overdamped':
+    # as overdamped(): jax-md's brownian step at kT = 0 with the known force
+    b_init, b_apply = simulate.brownian(lambda R, _known_force=None, **kwargs: _known_force,
+                                        shift_fn, dt or 0.1, kT=0., gamma=1.0)
+
+    def m_init(R, warm, **kwargs):
+      s = b_init(jax.random.PRNGKey(0), R)
+      F, warm = force_fn(s.position, warm, **kwargs)
+      return (DescentState(s.position, F), s), warm
+
+    def m_apply(states, **kwargs):
+      (known, s), warm = states
+      s = b_apply(s, _known_force=known.force, **kwargs)
+      F, warm = force_fn(s.position, warm, **kwargs)
+      return (DescentState(s.position, F), s), warm
+  else:
+    raise FoamInputError(f"unknown equilibration method {method!r}; use one of {', '.join(METHODS)}")
+
+  def init_fn(R, neighbor=None, **kwargs):
+    return m_init(R, init_state(R, neighbor if use_nbr else None), neighbor=neighbor, **kwargs)
+
+  def apply_fn(states, neighbor=None, **kwargs):
+    return m_apply(states, neighbor=neighbor, **kwargs)
+
+  def observe(states):
+    state = states[0][0] if method == 'overdamped' else states[0]
+    return state.position, state.force
+
+  def energy_of(states, neighbor, **kwargs):
+    return energy_s(observe(states)[0], neighbor, states[1], **kwargs)[0]
+
+  def rewarm(states, neighbor):
+    return states[0], init_state(observe(states)[0], neighbor if use_nbr else None)
+  return init_fn, apply_fn, observe, energy_of, rewarm
 
 
 def _progress(total, enabled):
@@ -179,8 +303,20 @@ class Equilibrator:
     def energy(R, neighbor=None, **kwargs):
       return energy_fn(R, neighbor, **kwargs) if use_nbr else energy_fn(R, **kwargs)
 
-    force_fn = masked_force_fn(energy, free)
-    init_fn, apply_fn, observe = minimizer(method, force_fn, shift_fn, radii, dt, step)
+    warm_start = getattr(energy_fn, 'warm_start', None)
+    self._rewarm = None
+    if warm_start is None:
+      force_fn = masked_force_fn(energy, free)
+      init_fn, apply_fn, observe = minimizer(method, force_fn, shift_fn, radii, dt, step)
+
+      def energy_of(state, nbr, **kwargs):
+        return energy(observe(state)[0], nbr, **kwargs)
+    else:
+      # the energy carries state between evaluations (Morse-Witten: the contact
+      # forces, so that each step's solve starts from the last one)
+      init_fn, apply_fn, observe, energy_of, rewarm = _warm_start_minimizer(
+          method, warm_start, free, shift_fn, radii, dt, step, use_nbr)
+      self._rewarm = jax.jit(rewarm)
     self._observe = observe
 
     def stats(F):
@@ -210,11 +346,11 @@ class Equilibrator:
       hist = jnp.zeros((chunk, 2), radii.dtype)
       state, nbr, k, maxf, hist = lax.while_loop(cond, body, (state, nbr, 0, maxf0, hist))
       # the energy is evaluated once per chunk, inside the same compilation
-      return state, nbr, k, maxf, hist, energy(observe(state)[0], nbr, **kwargs)
+      return state, nbr, k, maxf, hist, energy_of(state, nbr, **kwargs)
 
     def init(R, nbr, kwargs):
       state = init_fn(R, neighbor=nbr, **kwargs)
-      return state, stats(observe(state)[1]), energy(R, nbr, **kwargs)
+      return state, stats(observe(state)[1]), energy_of(state, nbr, **kwargs)
 
     self._run_chunk = jax.jit(run_chunk)
     self._init = jax.jit(init)
@@ -269,6 +405,8 @@ class Equilibrator:
         capacity = neighbor.idx.shape[-1] if neighbor.idx.ndim == 2 else neighbor.idx.size
         neighbor = self.neighbor_fn.allocate(observe(state)[0],
                                              extra_capacity=(retries - 1) * capacity // 2)
+        if self._rewarm is not None:
+          state = self._rewarm(state, neighbor)  # the energy state has the list's size
         reallocations += 1
         continue
       retries = 0

@@ -370,10 +370,16 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
           con, contacts_lib.wall_contacts(R, radii, normals, offsets, margin=margin))
     return con
 
-  def solve_problem(problem, f_init):
+  def solve_problem(problem, f_init, reuse=None):
+    # reuse: [c] where f_init belongs to the same contact (else the guess)
     con = problem.con
-    f0 = problem.initial_guess() if f_init is None else jnp.where(
-        con.mask, jnp.clip(f_init, 0., problem.f_cap), 0.)
+    if f_init is None:
+      f0 = problem.initial_guess()
+    else:
+      f0 = jnp.clip(f_init, 0., problem.f_cap)
+      if reuse is not None:
+        f0 = jnp.where(reuse, f0, problem.initial_guess())
+      f0 = jnp.where(con.mask, f0, 0.)
     return _solve(problem, f0, tol, max_iterations, cg_iterations)
 
   def solve_geometry(con, f_init):
@@ -405,6 +411,26 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     # envelope theorem: differentiate Phi at the fixed optimal forces
     return -problem.value(jax.lax.stop_gradient(f))
 
+  def init_state(R, neighbor=None):
+    """Warm-start state before the first solve: no contact is known."""
+    i, _ = pairs_fn(neighbor)
+    c = i.shape[0] + n * normals.shape[0]
+    none = -2 * jnp.ones(c, jnp.int32)
+    return {'force': jnp.zeros(c, radii.dtype), 'i': none, 'j': none, 'wall': none}
+
+  def energy_with_state(R, neighbor, state, **kwargs):
+    """``(energy, state)``: the energy, its solve started from the forces of
+    the previous call (contact by contact, where the same pair is at the same
+    index; a rebuilt neighbour list falls back to the single-contact guess)."""
+    con = geometry(R, neighbor, **kwargs)
+    slots = build_slots(jax.lax.stop_gradient(con), n, max_contacts)
+    problem = _Problem(con, slots, radii)
+    reuse = (state['i'] == con.i) & (state['j'] == con.j) & (state['wall'] == con.wall)
+    f = jax.lax.stop_gradient(solve_problem(problem.stopped(), state['force'], reuse)[0])
+    new = jax.lax.stop_gradient({'force': f, 'i': con.i, 'j': con.j, 'wall': con.wall})
+    return -problem.value(f), new
+
+  energy_fn.warm_start = (init_state, energy_with_state)
   return solve_fn, energy_fn
 
 
@@ -428,6 +454,10 @@ def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (),
     ``(energy_fn, solve_fn)``: ``energy_fn(R, f_init=None, **kwargs)`` is
     sum_i E_i (gamma R0^2); ``solve_fn(R, f_init=None, **kwargs)`` returns the
     :class:`Solution` with every contact force, displacement and validity flag.
+    ``energy_fn.warm_start`` is ``(init_state(R, neighbor), energy(R, neighbor,
+    state, **kwargs) -> (energy, state))``: the same energy with the contact
+    forces carried from call to call (the minimisers use it; see
+    :mod:`foam_md.equilibrate`).
   """
   n = len(np.asarray(radii))
   i, j = contacts_lib.all_pairs(n)
@@ -437,6 +467,9 @@ def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (),
 
   def energy(R, f_init=None, **kwargs):
     return energy_fn(R, None, f_init=f_init, **kwargs)
+  # (init_state(R, neighbor), energy(R, neighbor, state, **kwargs)) for the
+  # minimisers, which carry the contact forces from step to step
+  energy.warm_start = energy_fn.warm_start
 
   def solve(R, f_init=None, **kwargs):
     return solve_fn(R, None, f_init=f_init, **kwargs)
@@ -455,6 +488,7 @@ def morse_witten_neighbor_list(displacement: Callable, box, radii,
   ``(2 + margin) max(R)``.
   Returns:
     ``(neighbor_fn, energy_fn, solve_fn)`` with ``energy_fn(R, neighbor, ...)``
+    (and ``energy_fn.warm_start`` as in :func:`morse_witten`)
     and ``solve_fn(R, neighbor, ...)``.
   """
   _check_radii(radii)

@@ -218,6 +218,17 @@ class Scene:
       if self.external_energy is not None:
         total = total + self.external_energy(R, **kwargs)
       return total
+    warm = getattr(contact if self.uses_neighbor_list else pair, 'warm_start', None)
+    if warm is not None:
+      # the minimisers carry the Morse-Witten contact forces from step to step
+      init_state, contact_with_state = warm
+
+      def energy_with_state(R, neighbor, state, **kwargs):
+        total, state = contact_with_state(R, neighbor, state, **kwargs)
+        if self.external_energy is not None:
+          total = total + self.external_energy(R, **kwargs)
+        return total, state
+      energy_fn.warm_start = (init_state, energy_with_state)
     self.energy_fn = energy_fn
 
   def allocate(self, R=None):
@@ -233,8 +244,11 @@ class Scene:
     settings (cached: repeated runs and sweeps compile once)."""
     key = (method, force_tol, chunk, dt, step)
     if key not in self._equilibrators:
-      energy = (self.energy_fn if self.neighbor_fn is not None
-                else lambda R, **kw: self.energy_fn(R, None, **kw))
+      energy = self.energy_fn
+      if self.neighbor_fn is None:
+        energy = lambda R, **kw: self.energy_fn(R, None, **kw)
+        if hasattr(self.energy_fn, 'warm_start'):
+          energy.warm_start = self.energy_fn.warm_start
       self._equilibrators[key] = Equilibrator(
           energy, self.space.shift, jnp.asarray(self.radii), self.free, method, force_tol,
           chunk, self.neighbor_fn, dt, step)

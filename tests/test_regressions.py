@@ -1,0 +1,59 @@
+"""Regression tests for bugs and performance changes found while benchmarking
+(scripts/bench_speed.py, bench_accuracy.py, stress.py)."""
+import numpy as np
+import pytest
+import jax
+import jax.numpy as jnp
+
+from foam_md import structures
+from foam_md.equilibrate import METHODS, Equilibrator
+from foam_md.scene import HarmonicCage, Model, Scene
+
+
+def _with_trivial_state(energy_fn):
+  """The same energy with a (useless) warm-start state, so that the
+  Equilibrator takes its state-carrying path."""
+  def energy(R, **kwargs):
+    return energy_fn(R, **kwargs)
+
+  def energy_with_state(R, neighbor, state, **kwargs):
+    return energy_fn(R, **kwargs), state + 1
+  energy.warm_start = (lambda R, neighbor: jnp.zeros((), jnp.int32), energy_with_state)
+  return energy
+
+
+@pytest.mark.parametrize('method', METHODS)
+def test_state_carrying_minimisers_equal_the_plain_ones_bitwise(method):
+  # the warm-start path re-implements jax-md's FIRE and our descent and
+  # overdamped steps with a state threaded through: same steps, same numbers
+  R = structures.fcc_cluster(0.2).positions.copy()
+  R[0] += [0.08, 0.05, -0.03]
+  scene = Scene(R, 1.0, model=Model('durian'), externals=[HarmonicCage(r0=0.5)])
+  energy = lambda R, **kw: scene.energy_fn(R, None, **kw)
+  runs = []
+  for fn in (energy, _with_trivial_state(energy)):
+    eq = Equilibrator(fn, scene.space.shift, scene.radii, method=method, chunk=7,
+                      force_tol=1e-13)
+    runs.append(eq.run(R, max_steps=60, r0=0.6))
+  a, b = runs
+  assert a.steps == b.steps == 60
+  np.testing.assert_array_equal(np.asarray(a.position), np.asarray(b.position))
+  np.testing.assert_array_equal(a.history.max_force, b.history.max_force)
+  np.testing.assert_array_equal(a.history.energy, b.history.energy)
+
+
+def test_morse_witten_warm_start_reaches_the_same_state():
+  # carrying the contact forces between steps changes only the solver's
+  # starting point: the run ends at the same equilibrium, exactly converged
+  R = structures.fcc_cluster(0.2).positions.copy()
+  R[0] += [0.08, 0.05, -0.03]
+  scene = Scene(R, 1.0, model=Model('morse_witten'), fixed='outer')
+  energy = lambda R, **kw: scene.energy_fn(R, None, **kw)   # no warm_start attribute
+  cold = Equilibrator(energy, scene.space.shift, scene.radii, scene.free).run(R)
+  warm = scene.equilibrate()
+  assert hasattr(scene.energy_fn, 'warm_start')
+  assert cold.converged and warm.converged
+  np.testing.assert_allclose(np.asarray(warm.position), np.asarray(cold.position), atol=1e-10)
+  np.testing.assert_allclose(np.asarray(warm.position)[0], 0., atol=1e-10)
+  report = scene.analyse(warm.position)
+  assert report['valid'] and report['solver']['max_residual'] < 1e-12
