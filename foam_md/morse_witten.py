@@ -67,8 +67,10 @@ def green(cos_theta):
 
 
 def _log_ratio(f, R):
-  # ln(8 pi R / f), finite at f = 0 (where every term using it is multiplied by f)
-  return jnp.log(8. * PI * R / jnp.maximum(f, 1e-300))
+  # ln(8 pi R / f), finite at f = 0 (where every term using it is multiplied by
+  # f); the floor sqrt(tiny) keeps 8 pi R / f finite in float32 and float64
+  floor = np.sqrt(jnp.finfo(jnp.result_type(f, float)).tiny)
+  return jnp.log(8. * PI * R / jnp.maximum(f, floor))
 
 
 def psi(f, R):
@@ -170,7 +172,8 @@ class Solution:
     at_limit: some force reached the convexity cap (model past its validity).
     negative_curvature: the Hessian was not positive definite on some step.
     overflow: more candidate contacts on a bubble than slots.
-    edge_force: a candidate at the edge of the margin carries force.
+    edge_force: a pair or wall outside the candidate margin would touch: the
+      bulges of the solved shapes close its gap (raise ``margin``).
     valid: none of the above failures.
   """
   contacts: contacts_lib.Contacts
@@ -196,7 +199,8 @@ class _Problem:
     self.con, self.slots = con, slots
     self.pair = con.mask & ~con.is_wall
     self.R_i = radii[con.i]
-    self.R_j = jnp.where(self.pair, radii[con.j], 1.)
+    # a wall has no radius: its contact is capped by the bubble's own
+    self.R_j = jnp.where(self.pair, radii[con.j], self.R_i)
     direction = slot_directions(con, slots)
     cos = jnp.einsum('nkd,nld->nkl', direction, direction)
     k = slots.contact.shape[1]
@@ -345,6 +349,48 @@ def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
   return f, projected_residual(f, g), it, neg, n_cg
 
 
+def _max_bulge():
+  """The largest outward bulge per unit force, -min G (at cos(theta) ~ 0.25)."""
+  c = np.linspace(-1., 1. - 1e-9, 200001)
+  return 1.001 * float(np.max((0.5 + (4. / 3.) * c + c * np.log((1. - c) / 2.)) / (4. * PI)))
+
+
+_MAX_BULGE = _max_bulge()
+
+
+def _touching_beyond_margin(problem: _Problem, f, capacity: int = 256):
+  """Whether a pair (or wall) outside the candidate set would touch.
+
+  Its facets would sit at the zero-force displacements ``x = -sum G f`` (the
+  bulges of the solved shapes); it touches when ``x_i + x_j + delta > 0``.
+  Pairs whose gap exceeds the largest possible bulges are skipped; the others
+  (at most ``capacity``, else the answer is True) are checked exactly.
+  """
+  con, slots = problem.con, problem.slots
+  n = slots.contact.shape[0]
+  pair = problem.pair
+  load = jnp.zeros(n, f.dtype).at[con.i].add(jnp.where(con.mask, f, 0.))
+  load = load.at[jnp.where(pair, con.j, 0)].add(jnp.where(pair, f, 0.))
+  reach = _MAX_BULGE * load
+  other = jnp.where(con.is_wall, 0., reach[jnp.where(con.is_wall, 0, con.j)])
+  # padding entries of a neighbour list have i == j
+  suspect = ~con.mask & (con.i != con.j) & (-con.overlap < reach[con.i] + other)
+  count = jnp.sum(suspect)
+  (idx,) = jnp.nonzero(suspect, size=capacity, fill_value=0)
+  f_pad = jnp.concatenate([f, jnp.zeros(1, f.dtype)])
+  directions = slot_directions(con, slots)
+
+  def bulge(b, unit):
+    cos = jnp.einsum('skd,sd->sk', directions[b], unit)
+    return -jnp.sum(jnp.where(slots.valid[b], green(cos) * f_pad[slots.contact[b]], 0.), axis=1)
+
+  wall = con.is_wall[idx]
+  gap_closed = (bulge(con.i[idx], con.direction[idx])
+                + jnp.where(wall, 0., bulge(jnp.where(wall, 0, con.j[idx]), -con.direction[idx]))
+                + con.overlap[idx])
+  return jnp.any((jnp.arange(capacity) < count) & (gap_closed > 0)) | (count > capacity)
+
+
 def _check_radii(radii):
   radii = np.asarray(radii, dtype=float)
   if radii.ndim != 1 or np.any(~np.isfinite(radii)) or np.any(radii <= 0):
@@ -395,9 +441,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     max_residual = jnp.max(jnp.abs(residual))
     converged = max_residual <= tol
     at_limit = jnp.any(con.mask & (f >= problem.f_cap * (1. - 1e-9)))
-    edge_width = jnp.where(con.is_wall, margin * problem.R_i,
-                           margin * 0.5 * (problem.R_i + problem.R_j))
-    edge_force = jnp.any(con.mask & (f > 0) & (con.overlap < -0.9 * edge_width))
+    edge_force = _touching_beyond_margin(problem, f)
     valid = converged & ~at_limit & ~neg & ~slots.overflow & ~edge_force
     return Solution(con, f, x_i, x_j, residual, problem.bubble_energy(f, n),
                     max_residual, it, converged, at_limit, neg, slots.overflow,
