@@ -15,6 +15,7 @@ The factories follow ``jax_md.energy``: ``durian(...)`` returns
 """
 from typing import Callable, Sequence
 
+import numpy as np
 import jax.numpy as jnp
 from jax_md import partition, smap, space as jmd_space
 
@@ -100,7 +101,10 @@ def durian_neighbor_list(displacement: Callable, box, radii, k: float = 0.5,
   _check(radii, k, alpha)
   radii = jnp.asarray(radii, dtype=float)
   neighbor_kwargs.setdefault('format', partition.OrderedSparse)
-  neighbor_fn = partition.neighbor_list(displacement, box, 2. * jnp.max(radii),
+  # a Python float: jax-md keeps the cutoff as the list's static cell_size,
+  # and an array there breaks the comparison of two lists' pytree structure
+  # (a second scene's jitted minimiser then fails to trace)
+  neighbor_fn = partition.neighbor_list(displacement, box, 2. * float(np.max(np.asarray(radii))),
                                         dr_threshold, **neighbor_kwargs)
   pair_energy = smap.pair_neighbor_list(
       durian_pair, jmd_space.canonicalize_displacement_or_metric(displacement), sigma=(jnp.add, radii), k=k, alpha=alpha,

@@ -57,3 +57,23 @@ def test_morse_witten_warm_start_reaches_the_same_state():
   np.testing.assert_allclose(np.asarray(warm.position)[0], 0., atol=1e-10)
   report = scene.analyse(warm.position)
   assert report['valid'] and report['solver']['max_residual'] < 1e-12
+
+
+def test_two_periodic_durian_scenes_with_cell_lists_in_one_process():
+  # the Durian cutoff was a jax array, which jax-md stores as the list's static
+  # cell_size; a second scene's minimiser could then fail to trace ("arrays
+  # cannot be passed as metadata fields"), as in a sweep over the skin
+  pair = Scene(structures.bubble_pair(2.0).positions, 1.0, model=Model('morse_witten'),
+               externals=[HarmonicCage(r0=0.9)])
+  assert pair.equilibrate(force_tol=1e-10).converged
+  R, radii, box = structures.to_arrays(structures.random_packing(300, 0.2, 0.1, seed=3))
+  tight = Scene(R, radii, box, Model('durian')).equilibrate(force_tol=1e-12, max_steps=200000)
+  assert tight.converged
+  for skin in (0.05, 0.8):
+    scene = Scene(R, radii, box, Model('durian'), skin=skin)
+    assert scene.uses_neighbor_list and not scene._neighbor_kwargs()[0]['disable_cell_list']
+    # the static field must be a plain number (hashable, compared by value)
+    assert not isinstance(scene.allocate().cell_size, jax.Array)
+    result = scene.equilibrate(force_tol=1e-8, max_steps=200000)
+    assert result.converged
+    assert result.energy == pytest.approx(tight.energy, rel=1e-10)
