@@ -1,6 +1,7 @@
 """Minimisers: convergence to analytic equilibria, fixed bubbles, neighbour-list
 overflow redo, history records, interrupted runs keep their frames."""
 import numpy as np
+import jax.numpy as jnp
 import pytest
 import ase.io
 
@@ -112,3 +113,23 @@ def test_interrupted_run_keeps_written_frames(tmp_path, fcc_cell):
   assert [f.info['step'] for f in frames] == [0, 5, 10]
   np.testing.assert_array_equal(frames[0].arrays['radius'], np.ones(13))
   np.testing.assert_array_equal(frames[0].arrays['fixed'], np.arange(13) > 0)
+
+
+def test_warm_started_fire_follows_jax_md_fire(fcc_cell):
+  # the Morse-Witten minimiser threads the contact forces through FIRE; its
+  # steps must be jax-md's FIRE steps (solved from scratch every time)
+  import jax
+  from jax_md import minimize
+  from foam_md.equilibrate import masked_force_fn
+  scene = Scene(fcc_cell, 1.0, model=Model('morse_witten'), fixed='outer')
+  steps = 60
+  warm = scene.equilibrate(max_steps=steps, chunk=steps, dt=0.05)
+  # the warm-start path was the one used
+  assert scene.equilibrator(chunk=steps, dt=0.05)._rewarm is not None
+  cold_energy = lambda R: scene.energy_fn(R, None)  # no warm_start attribute
+  force = masked_force_fn(cold_energy, scene.free)
+  init, apply = minimize.fire_descent(force, scene.space.shift, dt_start=0.05, dt_max=0.2)
+  state = jax.jit(lambda R: jax.lax.fori_loop(0, steps, lambda _, s: apply(s), init(R)))(
+      jnp.asarray(fcc_cell))
+  assert warm.steps == steps
+  np.testing.assert_allclose(np.asarray(warm.position), np.asarray(state.position), atol=1e-10)
