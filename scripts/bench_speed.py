@@ -58,8 +58,9 @@ def measure(n, label, R, radii, box, fixed, models, relax_s):
   import jax.numpy as jnp
   from foam_md.equilibrate import Equilibrator
   from foam_md.scene import Model, Scene
-  steps = 20 if len(R) <= 10_000 else 5
   for name in models:
+    # Morse-Witten steps cost 10-100 times more: fewer of them
+    steps = 20 if len(R) <= 10_000 and (name != 'morse_witten' or len(R) < 1000) else 5
     row = dict(n=n, liquid_fraction=label, model=name, relax_s=relax_s)
     if name == 'jax_md':
       from jax_md import energy as jmd_energy
@@ -151,7 +152,10 @@ def worker(n, quick, models):
       relax_s = time.perf_counter() - t
       R = np.asarray(res.position)
       np.save(cache, R)
-    use = [m for m in models if not (n >= 100_000 and m == 'morse_witten')]
+    # Morse-Witten: not at 10^5 (see fcc_worker), nor at liquid fraction 0.1
+    # beyond 10^3, where (as fcc below 0.151) it has no solution and each
+    # evaluation runs to the Newton iteration bound
+    use = [m for m in models if not (m == 'morse_witten' and (n >= 100_000 or (lf == 0.1 and n > 1000)))]
     measure(n, lf, R, radii, box, None, use, relax_s)
   rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
   print(json.dumps({'n': n, 'peak_rss_bytes': rss}), flush=True)
