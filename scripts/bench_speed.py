@@ -6,6 +6,7 @@ scene skips.
     python scripts/bench_speed.py            # full run (N up to 10^5, ~10 min on 2 cores)
     python scripts/bench_speed.py --quick    # smoke run (N <= 10^3, ~2 min)
     python scripts/bench_speed.py --json out.json
+    python scripts/bench_speed.py --fcc-scaling 6 10 15 22   # scaling only, fcc crystals
 
 Each size runs in its own subprocess (so its peak RSS is its own). Packings are
 periodic random polydisperse (lognormal radii, relative spread 0.1) at liquid
@@ -174,6 +175,34 @@ def fcc_worker(m, quick):
   measure(len(R), 'fcc 0.2', R, radii, box, None, ['durian', 'morse_witten'], 0.)
   rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
   print(json.dumps({'n': len(R), 'peak_rss_bytes': rss}), flush=True)
+
+
+def fcc_scaling(ms):
+  """Time per force evaluation and FIRE step against N on fcc crystals (no
+  relaxation needed, so N up to ~10^5 fits in minutes), and the exponent of a
+  least-squares fit of log time against log N over the sizes >= 4000."""
+  import numpy as np
+  rows = []
+  for m in ms:
+    out = subprocess.run([sys.executable, __file__, '--fcc-worker', str(m), '--quick'],
+                         capture_output=True, text=True, cwd=ROOT)
+    if out.returncode:
+      print(out.stderr[-3000:], file=sys.stderr)
+    rows += [json.loads(l) for l in out.stdout.splitlines() if l.startswith('{') and 'model' in l]
+  print('| N | model | force eval (ms) | MW warm force (ms) | FIRE step (ms) | step / Durian |')
+  print('|---|---|---|---|---|---|')
+  durian = {r['n']: r['step_s'] for r in rows if r['model'] == 'durian'}
+  for r in rows:
+    warm = f"{r['force_warm_s'] * 1e3:.3g}" if 'force_warm_s' in r else '-'
+    ratio = f"{r['step_s'] / durian[r['n']]:.0f}" if r['model'] != 'durian' else '-'
+    print(f"| {r['n']} | {r['model']} | {r['force_s'] * 1e3:.3g} | {warm} | {r['step_s'] * 1e3:.3g} | {ratio} |")
+  for model in ('durian', 'morse_witten'):
+    for key in ('force_s', 'step_s'):
+      pts = [(r['n'], r[key]) for r in rows if r['model'] == model and r['n'] >= 4000]
+      if len(pts) >= 2:
+        n, t = np.log(np.array(pts)).T
+        print(f'{model} {key[:-2]}: exponent {np.polyfit(n, t, 1)[0]:.2f} '
+              f'(N = {", ".join(str(p[0]) for p in pts)})')
 
 
 # ----------------------------------------------------------------- start-up
@@ -408,7 +437,11 @@ def main():
   ap.add_argument('--models', default='durian,morse_witten', help=argparse.SUPPRESS)
   ap.add_argument('--savings-worker', action='store_true', help=argparse.SUPPRESS)
   ap.add_argument('--fcc-worker', type=int, help=argparse.SUPPRESS)
+  ap.add_argument('--fcc-scaling', type=int, nargs='*', metavar='M',
+                  help='only the scaling on fcc crystals of 4 M^3 bubbles (e.g. 6 10 15 22)')
   args = ap.parse_args()
+  if args.fcc_scaling is not None:
+    return fcc_scaling(args.fcc_scaling or [6, 10, 15, 22])
   if args.worker:
     return worker(args.worker, args.quick, args.models.split(','))
   if args.fcc_worker:
