@@ -177,6 +177,16 @@ def fcc_worker(m, quick):
   print(json.dumps({'n': len(R), 'peak_rss_bytes': rss}), flush=True)
 
 
+def _worker_records(arguments):
+  """The JSON lines a worker subprocess of this script prints (each size in a
+  process of its own, so that its peak memory is its own)."""
+  out = subprocess.run([sys.executable, __file__] + arguments, capture_output=True, text=True,
+                       cwd=ROOT)
+  if out.returncode:
+    print(out.stderr[-3000:], file=sys.stderr)
+  return [json.loads(line) for line in out.stdout.splitlines() if line.startswith('{')]
+
+
 def fcc_scaling(ms):
   """Time per force evaluation and FIRE step against N on fcc crystals (no
   relaxation needed, so N up to ~10^5 fits in minutes), and the exponent of a
@@ -184,11 +194,7 @@ def fcc_scaling(ms):
   import numpy as np
   rows = []
   for m in ms:
-    out = subprocess.run([sys.executable, __file__, '--fcc-worker', str(m), '--quick'],
-                         capture_output=True, text=True, cwd=ROOT)
-    if out.returncode:
-      print(out.stderr[-3000:], file=sys.stderr)
-    rows += [json.loads(l) for l in out.stdout.splitlines() if l.startswith('{') and 'model' in l]
+    rows += [d for d in _worker_records(['--fcc-worker', str(m), '--quick']) if 'model' in d]
   print('| N | model | force eval (ms) | MW warm force (ms) | FIRE step (ms) | step / Durian |')
   print('|---|---|---|---|---|---|')
   durian = {r['n']: r['step_s'] for r in rows if r['model'] == 'durian'}
@@ -459,42 +465,26 @@ def main():
       if n == 13 and models == 'jax_md':
         continue
       t = time.perf_counter()
-      out = subprocess.run([sys.executable, __file__, '--worker', str(n), '--models', models] + flags,
-                           capture_output=True, text=True, cwd=ROOT)
-      if out.returncode:
-        print(out.stderr[-3000:], file=sys.stderr)
-      for line in out.stdout.splitlines():
-        if line.startswith('{'):
-          d = json.loads(line)
-          if 'peak_rss_bytes' in d:
-            rss[(n, models)] = d['peak_rss_bytes']
-          else:
-            rows.append(d)
+      for d in _worker_records(['--worker', str(n), '--models', models] + flags):
+        if 'peak_rss_bytes' in d:
+          rss[(n, models)] = d['peak_rss_bytes']
+        else:
+          rows.append(d)
       print(f'N={n} {models}: {time.perf_counter() - t:.0f} s', file=sys.stderr, flush=True)
   for n in sizes:
     if n >= 100_000:
       # Morse-Witten at 10^5: an fcc crystal (30^3 cells, 108000 bubbles) with
       # small random displacements (a 200-step Durian relaxation of a random
       # packing of 10^5 bubbles leaves overlaps without a Morse-Witten solution)
-      out = subprocess.run([sys.executable, __file__, '--fcc-worker', '30'] + flags,
-                           capture_output=True, text=True, cwd=ROOT)
-      if out.returncode:
-        print(out.stderr[-3000:], file=sys.stderr)
-      for line in out.stdout.splitlines():
-        if line.startswith('{'):
-          d = json.loads(line)
-          if 'peak_rss_bytes' in d:
-            rss[(d['n'], 'fcc')] = d['peak_rss_bytes']
-          else:
-            rows.append(d)
+      for d in _worker_records(['--fcc-worker', '30'] + flags):
+        if 'peak_rss_bytes' in d:
+          rss[(d['n'], 'fcc')] = d['peak_rss_bytes']
+        else:
+          rows.append(d)
   start, cli = ([], []) if args.skip_startup else startup(args.quick)
   saves = []
   if not args.skip_savings:
-    out = subprocess.run([sys.executable, __file__, '--savings-worker'] + flags,
-                         capture_output=True, text=True, cwd=ROOT)
-    if out.returncode:
-      print(out.stderr[-3000:], file=sys.stderr)
-    saves = [json.loads(l) for l in out.stdout.splitlines() if l.startswith('{')]
+    saves = _worker_records(['--savings-worker'] + flags)
   print(report(rows, rss, start, cli, saves))
   if args.json:
     Path(args.json).write_text(json.dumps(dict(rows=rows, rss={str(k): v for k, v in rss.items()}, startup=start, cli=cli,
