@@ -84,6 +84,17 @@ SCHEMA = {
     },
 }
 REQUIRED = {'model': ('name',), 'structure': ('kind',), 'external': ('kind',)}
+_COMMON = {'kind', 'radii', 'fixed', 'displace'}
+_CLUSTER = _COMMON | {'liquid_fraction', 'spacing', 'shells', 'n_bubbles'}
+_CRYSTAL = _COMMON | {'liquid_fraction', 'repeat'}
+STRUCTURE_KEYS = {'positions': _COMMON | {'positions', 'box'},
+                  'fcc_cluster': _CLUSTER, 'hcp_cluster': _CLUSTER,
+                  'fcc_crystal': _CRYSTAL, 'hcp_crystal': _CRYSTAL,
+                  'random': _COMMON | {'n_bubbles', 'liquid_fraction', 'polydispersity', 'seed'},
+                  'file': _COMMON | {'path', 'index'},
+                  'pair': _COMMON | {'separation'}}
+# kinds whose structure a liquid fraction defines (a [sweep] can vary it)
+LIQUID_FRACTION_KINDS = ('fcc_cluster', 'hcp_cluster', 'fcc_crystal', 'hcp_crystal', 'random')
 EXTERNAL_KEYS = {'harmonic_cage': {'kind', 'r0', 'k', 'center'},
                  'wall': {'kind', 'normal', 'offset'},
                  'gravity': {'kind', 'bond_number', 'up'}}
@@ -209,13 +220,20 @@ def validate(raw: dict) -> dict:
   _positive('model.margin', model['margin'], strict=False)
   _positive('model.tol', model['tol'])
   _positive('model.force_threshold', model['force_threshold'])
+  _positive('model.max_iterations', model['max_iterations'])
   s = cfg['structure']
+  lf = s['liquid_fraction']
   _choice('structure.kind', s['kind'], STRUCTURES)
+  for key in raw['structure']:
+    if key not in STRUCTURE_KEYS[s['kind']]:
+      raise FoamInputError(f'structure.{key}: not a key of kind "{s["kind"]}" (use '
+                           f'{", ".join(sorted(STRUCTURE_KEYS[s["kind"]] - {"kind"}))})')
+  if s['spacing'] is not None and (lf is not None or cfg['sweep']['liquid_fraction'] is not None):
+    raise FoamInputError('structure.spacing: give either spacing or liquid_fraction, not both')
   radii = s['radii'] if isinstance(s['radii'], list) else [s['radii']]
   for n, r in enumerate(radii):
     if r <= 0:
       raise FoamInputError(f'structure.radii: bubble {n} has radius {r}; radii must be > 0')
-  lf = s['liquid_fraction']
   if lf is not None and not 0 < lf < 1:
     raise FoamInputError(f'structure.liquid_fraction: must be in (0, 1), got {lf}')
   if s['kind'] == 'positions' and s['positions'] is None:
@@ -247,6 +265,18 @@ def validate(raw: dict) -> dict:
   for key in ('r0', 'liquid_fraction'):
     if isinstance(sweep[key], (int, float)):
       sweep[key] = [sweep[key]]
+  for n, v in enumerate(sweep['r0'] or []):
+    if v < 0:
+      raise FoamInputError(f'sweep.r0[{n}]: must be >= 0, got {v}')
+  for n, v in enumerate(sweep['liquid_fraction'] or []):
+    if not 0 < v < 1:
+      raise FoamInputError(f'sweep.liquid_fraction[{n}]: must be in (0, 1), got {v}')
+  if sweep['liquid_fraction'] is not None and s['kind'] not in LIQUID_FRACTION_KINDS:
+    raise FoamInputError(f'sweep.liquid_fraction: kind "{s["kind"]}" has no liquid fraction to '
+                         f'vary (use one of {", ".join(LIQUID_FRACTION_KINDS)})')
+  if eq['float32'] and eq['force_tol'] is not None and eq['force_tol'] < 1e-6:
+    raise FoamInputError(f'equilibrate.force_tol: {eq["force_tol"]} is below what float32 '
+                         'reaches; use >= 1e-6 or float32 = false')
   return cfg
 
 

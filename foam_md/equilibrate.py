@@ -411,6 +411,8 @@ class Equilibrator:
         continue
       retries = 0
       state, neighbor, k = new_state, new_nbr, int(k)
+      if not np.isfinite(float(maxf)):
+        stop_reason = 'the forces are not finite'
       steps += k
       max_force = float(maxf)
       position, F = observe(state)

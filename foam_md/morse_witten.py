@@ -479,7 +479,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
 
 
 def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (),
-                 margin: float = 0.1, max_contacts: Optional[int] = None,
+                 margin: float = 0.2, max_contacts: Optional[int] = None,
                  tol: Optional[float] = None, max_iterations: int = 50,
                  cg_iterations: int = 200):
   """Morse-Witten energy over all pairs (small systems, no neighbour list).
@@ -521,7 +521,7 @@ def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (),
 
 
 def morse_witten_neighbor_list(displacement: Callable, box, radii,
-                               walls: Sequence[Wall] = (), margin: float = 0.1,
+                               walls: Sequence[Wall] = (), margin: float = 0.2,
                                max_contacts: int = 24, tol: Optional[float] = None,
                                max_iterations: int = 50, cg_iterations: int = 200,
                                dr_threshold: float = 0.2, **neighbor_kwargs):

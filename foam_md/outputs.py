@@ -20,7 +20,9 @@ from ase.calculators.singlepoint import SinglePointCalculator
 
 from foam_md.errors import FoamInputError
 
-RUN_FILES = ('results.json', 'history.csv', 'trajectory.extxyz', 'sweep.csv')
+# what a run writes, and the plots `foam-md plot` adds (a rerun replaces them all)
+RUN_FILES = ('results.json', 'history.csv', 'trajectory.extxyz', 'sweep.csv',
+             'convergence.png', 'structure.png', 'summary.png')
 
 
 def prepare_run_dir(path, overwrite=False) -> Path:

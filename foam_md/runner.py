@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import jax.numpy as jnp
 
 from foam_md import outputs, structures
 from foam_md.errors import FoamInputError
@@ -45,14 +46,19 @@ def build_structure(s: dict, liquid_fraction=None):
   if kind == 'pair':
     return structures.bubble_pair(s['separation'], s['radii'])
   if kind == 'file':
-    return structures.read_structure(s['path'], s['index'])
+    path = Path(s['path'])
+    if not path.is_absolute() and s.get('config_dir'):
+      path = Path(s['config_dir']) / path  # relative to the config file
+    return structures.read_structure(path, s['index'])
   raise FoamInputError(f'structure.kind: unknown value {kind!r}')
 
 
 def scene_from_config(cfg: dict, liquid_fraction=None) -> Scene:
   """The :class:`Scene` of a validated config."""
   s = cfg['structure']
-  atoms = build_structure(s, liquid_fraction)
+  source = cfg.get('source')
+  atoms = build_structure({**s, 'config_dir': Path(source).parent if source else None},
+                          liquid_fraction)
   positions, radii, box = structures.to_arrays(atoms)
   for entry in s['displace'] or []:
     i = entry[0]
@@ -88,19 +94,22 @@ def _prerelax(scene, cfg):
     return None
   durian = Scene(scene.positions, scene.radii, scene.space.box, Model('durian'),
                  scene.externals, ~scene.free, scene.uses_neighbor_list, scene.skin)
-  result = durian.equilibrate(force_tol=1e-8, max_steps=cfg['equilibrate']['max_steps'])
+  float64 = jnp.zeros(()).dtype == jnp.float64
+  result = durian.equilibrate(force_tol=1e-8 if float64 else 1e-4,
+                              max_steps=min(cfg['equilibrate']['max_steps'], 20_000))
   scene.positions = np.asarray(result.position)
   return result
 
 
 def _equilibrate(scene, cfg, writer, **energy_kwargs):
   eq = cfg['equilibrate']
-  frame_every = cfg['output']['frame_every']
-  on_chunk = None
+  chunk, on_chunk = eq['chunk'], None
   if writer is not None:
+    # frames are written between chunks
+    chunk = cfg['output']['frame_every'] or chunk
     on_chunk = lambda step, R, F, e: writer.write(step, R, F, e)
   return scene.equilibrate(method=eq['method'], force_tol=eq['force_tol'],
-                           max_steps=eq['max_steps'], chunk=frame_every or eq['chunk'],
+                           max_steps=eq['max_steps'], chunk=chunk,
                            dt=eq['dt'], step=eq['step'], on_chunk=on_chunk,
                            **energy_kwargs)
 

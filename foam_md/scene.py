@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 import jax
 import jax.numpy as jnp
 
@@ -93,6 +94,11 @@ def _check_positions(positions, radii):
       raise FoamInputError(f'bubble {i} has a non-finite position {positions[i].tolist()}')
     if not (np.isfinite(radii[i]) and radii[i] > 0):
       raise FoamInputError(f'bubble {i} has radius {radii[i]}; radii must be > 0')
+  # coincident centres have no contact direction
+  pairs = cKDTree(positions).query_pairs(1e-9 * radii.min(), output_type='ndarray')
+  if len(pairs):
+    i, j = sorted(pairs[0])
+    raise FoamInputError(f'bubbles {i} and {j} have the same centre {positions[i].tolist()}')
   return positions, radii
 
 
@@ -401,7 +407,7 @@ def _validity(sol, radii, model) -> dict:
   con = sol.contacts
   pair = con.wall < 0
   r_min = np.where(pair, np.minimum(radii[con.i], radii[np.where(pair, con.j, 0)]), radii[con.i])
-  tol = model.tol or 1e-12
+  tol = model.tol or (1e-12 if sol.force.dtype == np.float64 else 1e-5)
   bad = con.mask & ((np.abs(sol.residual) > tol)
                     | (sol.force >= mw_lib.CONVEXITY_LIMIT * r_min * (1. - 1e-5)))
   if not bad.any():

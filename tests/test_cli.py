@@ -64,6 +64,15 @@ BAD = [
     ('key of another external kind', PAIR.replace('k = 1.0', 'k = 1.0\nnormal = [0.0, 0.0, 1.0]'),
      'external[0].normal: not a key of kind "harmonic_cage"'),
     ('missing table', '[model]\nname = "durian"\n', '[structure]: missing table'),
+    ('key of another structure kind', PAIR.replace('radii = 1.0', 'radii = 1.0\nrepeat = [2, 2, 2]'),
+     'structure.repeat: not a key of kind "positions"'),
+    ('sweep of a liquid fraction a kind lacks', PAIR + '\n[sweep]\nliquid_fraction = [0.1, 0.2]\n',
+     'sweep.liquid_fraction: kind "positions" has no liquid fraction'),
+    ('sweep value out of range', PAIR + '\n[sweep]\nr0 = [0.5, -0.1]\n', 'sweep.r0[1]: must be >= 0'),
+    ('spacing and liquid fraction', '[model]\nname = "durian"\n[structure]\nkind = "fcc_cluster"\n'
+     'spacing = 1.9\nliquid_fraction = 0.2\n', 'give either spacing or liquid_fraction'),
+    ('float32 tolerance', PAIR.replace('force_tol = 1e-12', 'force_tol = 1e-12\nfloat32 = true'),
+     'equilibrate.force_tol: 1e-12 is below what float32 reaches'),
     ('bad TOML', '[model\nname = 1', 'not valid TOML'),
 ]
 
@@ -85,10 +94,12 @@ def test_missing_config_file(tmp_path, capsys):
   assert code == 2 and 'config file not found' in err
 
 
-def test_nan_in_python_api_names_the_bubble():
+def test_nan_and_coincident_bubbles_in_python_api_name_the_bubbles():
   from foam_md.scene import Scene
   with pytest.raises(FoamInputError, match='bubble 1 has a non-finite position'):
     Scene([[0., 0., 0.], [np.nan, 0., 0.]], 1.0)
+  with pytest.raises(FoamInputError, match='bubbles 0 and 2 have the same centre'):
+    Scene([[0., 0., 0.], [2., 0., 0.], [0., 0., 0.]], 1.0)
 
 
 def test_every_shipped_config_validates():
@@ -180,3 +191,21 @@ def test_render_plot_and_export_commands(tmp_path, capsys):
     code, _, err = _run(argv, capsys)
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
   assert (tmp_path / 'pair.png').read_bytes() == before
+
+
+def test_structure_file_is_read_relative_to_the_config(tmp_path, capsys, monkeypatch):
+  from foam_md import structures
+  atoms = structures.fcc_cluster(0.2)
+  atoms.arrays['fixed'] = np.arange(13) > 0
+  ase.io.write(tmp_path / 'cell.extxyz', atoms)
+  path = _write(tmp_path, '[model]\nname = "durian"\n[structure]\nkind = "file"\n'
+                'path = "cell.extxyz"\n[equilibrate]\nmax_steps = 0\n')
+  elsewhere = tmp_path / 'elsewhere'
+  elsewhere.mkdir()
+  monkeypatch.chdir(elsewhere)
+  code, _, err = _run(['run', str(path), '--out', str(tmp_path / 'run'), '--quiet'], capsys)
+  assert code == 0, err
+  results = json.loads((tmp_path / 'run' / 'results.json').read_text())
+  assert results['n_bubbles'] == 13 and results['fixed'] == [False] + [True] * 12
+  # the undisturbed cell is in equilibrium: evaluated only, and converged
+  assert results['steps'] == 0 and results['converged']
