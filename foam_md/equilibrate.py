@@ -90,18 +90,24 @@ def masked_force_fn(energy_fn: Callable, free) -> Callable:
 def descent(force_fn: Callable, shift_fn: Callable, radii, step: float = 0.1,
             max_move: float = 0.1):
   """The original study's simultaneous steepest descent: each bubble moves by
-  ``step F_i``, at most ``max_move R_i`` (the study's cap is 0.1 R)."""
+  ``step F_i``, at most ``max_move R_i`` (the study's cap is 0.1 R).
+
+  ``force_fn(R, warm, **kwargs) -> (F, warm)`` threads an energy state (``()``
+  for energies without one); states are ``(DescentState, warm)``."""
   cap = max_move * jnp.asarray(radii)[:, None]
 
-  def init_fn(R, **kwargs):
-    return DescentState(R, force_fn(R, **kwargs))
+  def init_fn(R, warm, **kwargs):
+    F, warm = force_fn(R, warm, **kwargs)
+    return DescentState(R, F), warm
 
-  def apply_fn(state, **kwargs):
+  def apply_fn(states, **kwargs):
+    state, warm = states
     F = state.force
     norm = jnp.linalg.norm(F, axis=1, keepdims=True)
     move = step * F * jnp.minimum(1., cap / jnp.maximum(step * norm, 1e-300))
     R = shift_fn(state.position, move)
-    return DescentState(R, force_fn(R, **kwargs))
+    F, warm = force_fn(R, warm, **kwargs)
+    return DescentState(R, F), warm
   return init_fn, apply_fn
 
 
@@ -109,37 +115,48 @@ def overdamped(force_fn: Callable, shift_fn: Callable, dt: float = 0.1,
                gamma: float = 1.0):
   """Zero-temperature overdamped dynamics via ``jax_md.simulate.brownian``
   (one force evaluation per step: brownian is handed the force already known
-  at its position)."""
+  at its position). ``force_fn`` and the energy state as in :func:`descent`;
+  states are ``((DescentState, brownian state), warm)``."""
   init, apply = simulate.brownian(lambda R, _known_force=None, **kwargs: _known_force,
                                   shift_fn, dt, kT=0., gamma=gamma)
   key = jax.random.PRNGKey(0)
 
-  def init_fn(R, **kwargs):
+  def init_fn(R, warm, **kwargs):
     s = init(key, R)
-    return DescentState(s.position, force_fn(s.position, **kwargs)), s
+    F, warm = force_fn(s.position, warm, **kwargs)
+    return (DescentState(s.position, F), s), warm
 
   def apply_fn(states, **kwargs):
-    known, s = states
+    (known, s), warm = states
     s = apply(s, _known_force=known.force, **kwargs)
-    return DescentState(s.position, force_fn(s.position, **kwargs)), s
+    F, warm = force_fn(s.position, warm, **kwargs)
+    return (DescentState(s.position, F), s), warm
   return init_fn, apply_fn
+
+
+def _stateful(method, force_fn, shift_fn, radii, dt, step):
+  """``(init_fn(R, warm), apply_fn, observe)`` of the descent or overdamped
+  method for ``force_fn(R, warm, **kwargs) -> (F, warm)``."""
+  if method == 'descent':
+    init_fn, apply_fn = descent(force_fn, shift_fn, radii, step=step or 0.1)
+    return init_fn, apply_fn, lambda s: (s[0].position, s[0].force)
+  if method == 'overdamped':
+    init_fn, apply_fn = overdamped(force_fn, shift_fn, dt=dt or 0.1)
+    return init_fn, apply_fn, lambda s: (s[0][0].position, s[0][0].force)
+  raise FoamInputError(f"unknown equilibration method {method!r}; use one of {', '.join(METHODS)}")
 
 
 def minimizer(method: str, force_fn: Callable, shift_fn: Callable, radii,
               dt: Optional[float] = None, step: Optional[float] = None):
-  """``(init_fn, apply_fn, observe)`` for a method name; ``observe(state)``
-  returns ``(position, force)``."""
+  """``(init_fn, apply_fn, observe)`` for a method name and a plain
+  ``force_fn(R, **kwargs)``; ``observe(state)`` returns ``(position, force)``."""
   if method == 'fire':
     init_fn, apply_fn = minimize.fire_descent(force_fn, shift_fn,
                                               dt_start=dt or 0.1, dt_max=4 * (dt or 0.1))
     return init_fn, apply_fn, lambda s: (s.position, s.force)
-  if method == 'descent':
-    init_fn, apply_fn = descent(force_fn, shift_fn, radii, step=step or 0.1)
-    return init_fn, apply_fn, lambda s: (s.position, s.force)
-  if method == 'overdamped':
-    init_fn, apply_fn = overdamped(force_fn, shift_fn, dt=dt or 0.1)
-    return init_fn, apply_fn, lambda s: (s[0].position, s[0].force)
-  raise FoamInputError(f"unknown equilibration method {method!r}; use one of {', '.join(METHODS)}")
+  init_fn, apply_fn, observe = _stateful(
+      method, lambda R, warm, **kwargs: (force_fn(R, **kwargs), warm), shift_fn, radii, dt, step)
+  return lambda R, **kwargs: init_fn(R, (), **kwargs), apply_fn, observe
 
 
 def _fire_with_state(force_fn, shift_fn, dt_start=0.1, dt_max=0.4, n_min=5, f_inc=1.1,
@@ -203,50 +220,15 @@ def _warm_start_minimizer(method, warm_start, free, shift_fn, radii, dt, step, u
   if method == 'fire':
     m_init, m_apply = _fire_with_state(force_fn, shift_fn, dt_start=dt or 0.1,
                                        dt_max=4 * (dt or 0.1))
-  elif method == 'descent':
-    cap = 0.1 * jnp.asarray(radii)[:, None]
-    factor = step or 0.1
-
-    def m_init(R, warm, **kwargs):
-      F, warm = force_fn(R, warm, **kwargs)
-      return DescentState(R, F), warm
-
-    def m_apply(states, **kwargs):
-      # as descent()
-      (state, warm) = states
-      F = state.force
-      norm = jnp.linalg.norm(F, axis=1, keepdims=True)
-      move = factor * F * jnp.minimum(1., cap / jnp.maximum(factor * norm, 1e-300))
-      R = shift_fn(state.position, move)
-      F, warm = force_fn(R, warm, **kwargs)
-      return DescentState(R, F), warm
-  elif method == 'overdamped':
-    # as overdamped(): jax-md's brownian step at kT = 0 with the known force
-    b_init, b_apply = simulate.brownian(lambda R, _known_force=None, **kwargs: _known_force,
-                                        shift_fn, dt or 0.1, kT=0., gamma=1.0)
-
-    def m_init(R, warm, **kwargs):
-      s = b_init(jax.random.PRNGKey(0), R)
-      F, warm = force_fn(s.position, warm, **kwargs)
-      return (DescentState(s.position, F), s), warm
-
-    def m_apply(states, **kwargs):
-      (known, s), warm = states
-      s = b_apply(s, _known_force=known.force, **kwargs)
-      F, warm = force_fn(s.position, warm, **kwargs)
-      return (DescentState(s.position, F), s), warm
+    observe = lambda states: (states[0].position, states[0].force)
   else:
-    raise FoamInputError(f"unknown equilibration method {method!r}; use one of {', '.join(METHODS)}")
+    m_init, m_apply, observe = _stateful(method, force_fn, shift_fn, radii, dt, step)
 
   def init_fn(R, neighbor=None, **kwargs):
     return m_init(R, init_state(R, neighbor if use_nbr else None), neighbor=neighbor, **kwargs)
 
   def apply_fn(states, neighbor=None, **kwargs):
     return m_apply(states, neighbor=neighbor, **kwargs)
-
-  def observe(states):
-    state = states[0][0] if method == 'overdamped' else states[0]
-    return state.position, state.force
 
   def energy_of(states, neighbor, **kwargs):
     return energy_s(observe(states)[0], neighbor, states[1], **kwargs)[0]
