@@ -48,7 +48,7 @@ from jax import lax
 from jax_md import dataclasses, partition
 
 from foam_md import contacts as contacts_lib
-from foam_md.errors import FoamInputError
+from foam_md.structures import check_radii
 from foam_md.walls import Wall, wall_arrays
 
 PI = np.pi
@@ -391,17 +391,10 @@ def _touching_beyond_margin(problem: _Problem, f, capacity: int = 256):
   return jnp.any((jnp.arange(capacity) < count) & (gap_closed > 0)) | (count > capacity)
 
 
-def _check_radii(radii):
-  radii = np.asarray(radii, dtype=float)
-  if radii.ndim != 1 or np.any(~np.isfinite(radii)) or np.any(radii <= 0):
-    bad = np.flatnonzero(~np.isfinite(radii) | (radii <= 0))
-    raise FoamInputError(f'bubble {int(bad[0])} has radius {radii[bad[0]]}: radii must be positive')
-
-
 def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
           cg_iterations, pairs_fn):
   """Shared core: ``solve_fn(R, neighbor, **kw) -> Solution``, ``energy_fn``."""
-  _check_radii(radii)
+  check_radii(radii, np.size(radii))
   radii = jnp.asarray(radii, dtype=float)
   n = radii.shape[0]
   normals, offsets = wall_arrays(walls)
@@ -535,7 +528,7 @@ def morse_witten_neighbor_list(displacement: Callable, box, radii,
     (and ``energy_fn.warm_start`` as in :func:`morse_witten`)
     and ``solve_fn(R, neighbor, ...)``.
   """
-  _check_radii(radii)
+  check_radii(radii, np.size(radii))
   r_max = float(np.max(radii))
   neighbor_kwargs.setdefault('format', partition.OrderedSparse)
   neighbor_fn = partition.neighbor_list(displacement, box, (2. + margin) * r_max,

@@ -81,19 +81,8 @@ class Gravity:
 
 
 def _check_positions(positions, radii):
-  positions = np.asarray(positions, dtype=float)
-  radii = np.asarray(radii, dtype=float)
-  if positions.ndim != 2 or positions.shape[1] != 3:
-    raise FoamInputError(f'positions must have shape [n, 3], got {list(positions.shape)}')
-  if radii.ndim == 0:
-    radii = np.full(len(positions), float(radii))
-  if radii.shape != (len(positions),):
-    raise FoamInputError(f'{len(radii)} radii for {len(positions)} bubbles')
-  for i in range(len(positions)):
-    if not np.all(np.isfinite(positions[i])):
-      raise FoamInputError(f'bubble {i} has a non-finite position {positions[i].tolist()}')
-    if not (np.isfinite(radii[i]) and radii[i] > 0):
-      raise FoamInputError(f'bubble {i} has radius {radii[i]}; radii must be > 0')
+  """Validated positions ``[n, 3]`` and radii ``[n]``, no two centres coincident."""
+  positions, radii = structures.check_bubbles(positions, radii)
   # coincident centres have no contact direction
   pairs = cKDTree(positions).query_pairs(1e-9 * radii.min(), output_type='ndarray')
   if len(pairs):

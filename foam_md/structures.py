@@ -89,7 +89,7 @@ def _check_repeat(repeat):
   return tuple(int(m) for m in repeat)
 
 
-def _check_radii(radii, n):
+def check_radii(radii, n):
   """Validated float64 copy of radii [n] > 0; a scalar is used for all n."""
   radii = np.asarray(radii, dtype=np.float64)
   if radii.ndim == 0:
@@ -108,7 +108,7 @@ def _check_radii(radii, n):
   return radii
 
 
-def _check_bubbles(positions, radii):
+def check_bubbles(positions, radii):
   """Validated float64 copies: positions [n, 3] finite, radii [n] > 0."""
   positions = np.array(positions, dtype=np.float64)
   if positions.ndim != 2 or positions.shape[1] != 3:
@@ -118,7 +118,7 @@ def _check_bubbles(positions, radii):
   if bad.size:
     raise FoamInputError(
         f'bubble {bad[0]} has a non-finite position {positions[bad[0]].tolist()}')
-  return positions, _check_radii(radii, len(positions))
+  return positions, check_radii(radii, len(positions))
 
 
 def _box_matrix(box):
@@ -400,7 +400,7 @@ def from_arrays(positions, radii, box=None, fixed=None):
     ``Atoms`` of symbol 'X' with ``arrays['radius']`` float64 [n]; pbc all True
     with the given cell, or all False without a cell when ``box`` is None.
   """
-  positions, radii = _check_bubbles(positions, radii)
+  positions, radii = check_bubbles(positions, radii)
   if box is None:
     atoms = Atoms(SYMBOL * len(positions), positions=positions, pbc=False)
   else:
@@ -436,7 +436,7 @@ def to_arrays(atoms):
         f'mixed periodicity pbc={pbc.tolist()} is not supported; '
         'use all True or all False')
   radii = atoms.arrays.get('radius', np.ones(len(atoms)))
-  positions, radii = _check_bubbles(atoms.positions, radii)
+  positions, radii = check_bubbles(atoms.positions, radii)
   box = _box_matrix(atoms.cell[:]) if pbc.all() else None
   return positions, radii, box
 
@@ -493,7 +493,7 @@ def outer_mask(positions, radii=None):
   Returns:
     bool [n], True for outer bubbles.
   """
-  positions, sizes = _check_bubbles(positions, 1.0 if radii is None else radii)
+  positions, sizes = check_bubbles(positions, 1.0 if radii is None else radii)
   n = len(positions)
   if n < 2:
     return np.ones(n, dtype=bool)
@@ -521,6 +521,6 @@ def liquid_fraction(radii, box):
   """
   if box is None:
     raise FoamInputError('liquid fraction needs a periodic box, got box=None')
-  radii = _check_radii(radii, np.size(radii))
+  radii = check_radii(radii, np.size(radii))
   volume = abs(np.linalg.det(_box_matrix(box)))
   return float(1.0 - np.sum(4.0 / 3.0 * np.pi * radii**3) / volume)
