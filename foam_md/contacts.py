@@ -101,6 +101,16 @@ def concatenate(a: Contacts, b: Contacts) -> Contacts:
                     zip(dataclasses.astuple(a), dataclasses.astuple(b))])
 
 
+def all_contacts(displacement: Callable, R, radii, i, j, normals, offsets, margin=0.,
+                 **kwargs) -> Contacts:
+  """The pair contacts of ``(i, j)`` followed by every bubble-wall contact
+  (walls ``normals [w, 3]``, ``offsets [w]``; ``w`` may be 0)."""
+  con = pair_contacts(displacement, R, radii, i, j, margin=margin, **kwargs)
+  if normals.shape[0]:
+    con = concatenate(con, wall_contacts(R, radii, normals, offsets, margin=margin))
+  return con
+
+
 def neighbor_pairs(neighbor):
   """``(i, j)`` of an ``OrderedSparse`` jax-md neighbour list."""
   return neighbor.idx[0], neighbor.idx[1]

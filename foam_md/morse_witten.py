@@ -403,11 +403,8 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
 
   def geometry(R, neighbor, **kwargs):
     i, j = pairs_fn(neighbor)
-    con = contacts_lib.pair_contacts(displacement, R, radii, i, j, margin=margin, **kwargs)
-    if normals.shape[0]:
-      con = contacts_lib.concatenate(
-          con, contacts_lib.wall_contacts(R, radii, normals, offsets, margin=margin))
-    return con
+    return contacts_lib.all_contacts(displacement, R, radii, i, j, normals, offsets, margin,
+                                     **kwargs)
 
   def solve_problem(problem, f_init, reuse=None):
     # reuse: [c] where f_init belongs to the same contact (else the guess)

@@ -285,14 +285,10 @@ class Scene:
     return contact_e, external_e, F, detail
 
   def _durian_contacts(self, R, neighbor):
-    radii = jnp.asarray(self.radii)
     i, j = (contacts_lib.neighbor_pairs(neighbor) if neighbor is not None
             else contacts_lib.all_pairs(self.n))
-    con = contacts_lib.pair_contacts(self.space.displacement, R, radii, i, j)
-    if self.walls:
-      normals, offsets = wall_arrays(self.walls)
-      con = contacts_lib.concatenate(con, contacts_lib.wall_contacts(R, radii, normals, offsets))
-    return con
+    return contacts_lib.all_contacts(self.space.displacement, R, jnp.asarray(self.radii), i, j,
+                                     *wall_arrays(self.walls))
 
   def evaluate(self, R, neighbor=None, **energy_kwargs):
     """``(contact energy, external energy, forces [n, 3], detail)`` as numpy,
