@@ -6,7 +6,7 @@ list in ``OrderedSparse`` format (each pair once, padding index ``n``), plus
 every bubble-wall pair. All arrays have a static length ``c``; ``mask`` marks
 the entries that are real candidates.
 """
-from typing import Callable, Optional
+from typing import Callable
 
 import numpy as np
 import jax.numpy as jnp

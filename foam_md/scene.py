@@ -11,7 +11,7 @@ result: contacts with forces, energies, pressure, validity.
     result = scene.equilibrate()
     report = scene.analyse(result.position)
 """
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np

@@ -271,7 +271,6 @@ def savings(quick):
   import jax
   jax.config.update('jax_enable_x64', True)
   import numpy as np
-  import jax.numpy as jnp
   from foam_md import structures
   from foam_md.scene import Gravity, HarmonicCage, Model, Scene
   out = []

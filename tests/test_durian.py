@@ -4,7 +4,6 @@ Every energy function is built and jitted once per module (JAX compilation
 dominates the run time); parameter sweeps go through ``jax.vmap``.
 """
 import numpy as np
-import pytest
 import jax
 import jax.numpy as jnp
 from scipy.optimize import minimize_scalar
