@@ -33,6 +33,7 @@ SCHEMA = {
         'tol': (NUMBER, None),
         'max_iterations': (int, 50),
         'force_threshold': (NUMBER, 0.5),
+        'step_tol': (NUMBER, 1e-3),
     },
     'structure': {
         'kind': (str, None),
@@ -220,6 +221,7 @@ def validate(raw: dict) -> dict:
   _positive('model.margin', model['margin'], strict=False)
   _positive('model.tol', model['tol'])
   _positive('model.force_threshold', model['force_threshold'])
+  _positive('model.step_tol', model['step_tol'], strict=False)
   _positive('model.max_iterations', model['max_iterations'])
   s = cfg['structure']
   lf = s['liquid_fraction']

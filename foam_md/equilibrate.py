@@ -22,7 +22,14 @@ neighbor), energy(R, neighbor, state, **kwargs) -> (energy, state))``: the
 same energy with a state handed from each evaluation to the next. The
 Morse-Witten energies have it (the state is the contact forces, so each step's
 contact solve starts from the last step's forces: a few Newton iterations
-instead of a solve from scratch), and the minimisers here use it.
+instead of a solve from scratch), and the minimisers here use it. A dict state
+with a ``'force_scale'`` entry gets the largest net force on a free bubble
+stored there after each evaluation, so that the energy can solve the next
+step only as accurately as its forces need (Morse-Witten's ``step_tol``).
+The state is made on the host (``init_state`` may size its arrays from the
+data, as a neighbour list does); a dict state whose ``'overflow'`` entry turns
+True ran out of capacity: the chunk is redone from the last good state with
+``init_state(R, neighbor, grow=previous state)``, as for a neighbour list.
 """
 import sys
 from dataclasses import dataclass
@@ -205,9 +212,9 @@ def _warm_start_minimizer(method, warm_start, free, shift_fn, radii, dt, step, u
   evaluation to the next (``energy_fn.warm_start``, e.g. the Morse-Witten
   contact forces, so that each contact solve starts from the last one): the
   same steps as :func:`minimizer`, with the state threaded through. Returns
-  ``(init_fn, apply_fn, observe, energy_of, rewarm)`` on states
+  ``(init_fn(R, warm), apply_fn, observe, energy_of)`` on states
   ``(minimiser state, energy state)``."""
-  init_state, energy_state = warm_start
+  _, energy_state = warm_start
   free = jnp.asarray(free)[:, None]
 
   def energy_s(R, neighbor, warm, **kwargs):
@@ -215,7 +222,10 @@ def _warm_start_minimizer(method, warm_start, free, shift_fn, radii, dt, step, u
 
   def force_fn(R, warm, neighbor=None, **kwargs):
     grad, warm = jax.grad(lambda R: energy_s(R, neighbor, warm, **kwargs), has_aux=True)(R)
-    return jnp.where(free, -grad, 0.), warm
+    F = jnp.where(free, -grad, 0.)
+    if isinstance(warm, dict) and 'force_scale' in warm:
+      warm = {**warm, 'force_scale': jnp.max(jnp.linalg.norm(F, axis=1))}
+    return F, warm
 
   if method == 'fire':
     m_init, m_apply = _fire_with_state(force_fn, shift_fn, dt_start=dt or 0.1,
@@ -224,18 +234,15 @@ def _warm_start_minimizer(method, warm_start, free, shift_fn, radii, dt, step, u
   else:
     m_init, m_apply, observe = _stateful(method, force_fn, shift_fn, radii, dt, step)
 
-  def init_fn(R, neighbor=None, **kwargs):
-    return m_init(R, init_state(R, neighbor if use_nbr else None), neighbor=neighbor, **kwargs)
+  def init_fn(R, warm, neighbor=None, **kwargs):
+    return m_init(R, warm, neighbor=neighbor, **kwargs)
 
   def apply_fn(states, neighbor=None, **kwargs):
     return m_apply(states, neighbor=neighbor, **kwargs)
 
   def energy_of(states, neighbor, **kwargs):
     return energy_s(observe(states)[0], neighbor, states[1], **kwargs)[0]
-
-  def rewarm(states, neighbor):
-    return states[0], init_state(observe(states)[0], neighbor if use_nbr else None)
-  return init_fn, apply_fn, observe, energy_of, rewarm
+  return init_fn, apply_fn, observe, energy_of
 
 
 def _progress(total, enabled):
@@ -286,33 +293,37 @@ class Equilibrator:
       return energy_fn(R, neighbor, **kwargs) if use_nbr else energy_fn(R, **kwargs)
 
     warm_start = getattr(energy_fn, 'warm_start', None)
-    self._rewarm = None
+    self.warm_start = warm_start
     if warm_start is None:
       force_fn = masked_force_fn(energy, free)
-      init_fn, apply_fn, observe = minimizer(method, force_fn, shift_fn, radii, dt, step)
+      plain_init, apply_fn, observe = minimizer(method, force_fn, shift_fn, radii, dt, step)
+
+      def init_fn(R, warm, **kwargs):
+        return plain_init(R, **kwargs)
 
       def energy_of(state, nbr, **kwargs):
         return energy(observe(state)[0], nbr, **kwargs)
     else:
       # the energy carries state between evaluations (Morse-Witten: the contact
       # forces, so that each step's solve starts from the last one)
-      init_fn, apply_fn, observe, energy_of, rewarm = _warm_start_minimizer(
+      init_fn, apply_fn, observe, energy_of = _warm_start_minimizer(
           method, warm_start, free, shift_fn, radii, dt, step, use_nbr)
-      self._rewarm = jax.jit(rewarm)
     self._observe = observe
+    self._use_nbr = use_nbr
 
     def stats(F):
       norm = jnp.linalg.norm(F, axis=1)
       n_free = jnp.maximum(jnp.sum(free), 1)
       return jnp.max(jnp.where(free, norm, 0.)), jnp.sum(jnp.where(free, norm, 0.)) / n_free
 
-    def overflow(nbr):
-      return (nbr.did_buffer_overflow != 0) if use_nbr else jnp.zeros((), bool)
+    def overflow(state, nbr):
+      over = (nbr.did_buffer_overflow != 0) if use_nbr else jnp.zeros((), bool)
+      return over | _warm_overflow(state[1]) if warm_start is not None else over
 
     def run_chunk(state, nbr, budget, kwargs):
       def cond(carry):
         state, nbr, k, maxf, hist = carry
-        return (k < budget) & (maxf > force_tol) & ~overflow(nbr)
+        return (k < budget) & (maxf > force_tol) & ~overflow(state, nbr)
 
       def body(carry):
         state, nbr, k, _, hist = carry
@@ -330,12 +341,22 @@ class Equilibrator:
       # the energy is evaluated once per chunk, inside the same compilation
       return state, nbr, k, maxf, hist, energy_of(state, nbr, **kwargs)
 
-    def init(R, nbr, kwargs):
-      state = init_fn(R, neighbor=nbr, **kwargs)
+    def init(R, nbr, warm, kwargs):
+      state = init_fn(R, warm, neighbor=nbr, **kwargs)
       return state, stats(observe(state)[1]), energy_of(state, nbr, **kwargs)
 
     self._run_chunk = jax.jit(run_chunk)
     self._init = jax.jit(init)
+
+  def _new_warm(self, R, neighbor, grow=None):
+    """A fresh energy state at ``R`` (``()`` for an energy without one);
+    ``grow``: the state that overflowed, to be replaced by a larger one."""
+    if self.warm_start is None:
+      return ()
+    nbr = neighbor if self._use_nbr else None
+    if grow is None:
+      return self.warm_start[0](R, nbr)
+    return self.warm_start[0](R, nbr, grow=grow)
 
   def run(self, R, max_steps: int = 100_000, neighbor=None,
           on_chunk: Optional[Callable] = None, progress: Optional[bool] = None,
@@ -365,7 +386,7 @@ class Equilibrator:
       if neighbor is None:
         neighbor = self.neighbor_fn.allocate(R)
     observe, chunk = self._observe, self.chunk
-    state, (max_force, mean_force), e = self._init(R, neighbor, kw)
+    state, (max_force, mean_force), e = self._init(R, neighbor, self._new_warm(R, neighbor), kw)
     max_force, mean_force, e = float(max_force), float(mean_force), float(e)
     position, F = observe(state)
     steps, retries = 0, 0
@@ -377,18 +398,24 @@ class Equilibrator:
     while steps < max_steps and not max_force <= self.force_tol and stop_reason is None:
       budget = min(chunk, max_steps - steps)
       new_state, new_nbr, k, maxf, hist, e = self._run_chunk(state, neighbor, budget, kw)
-      if self.neighbor_fn is not None and bool(new_nbr.did_buffer_overflow):
-        # redo the chunk from the last good state with a bigger list; a chunk
-        # that overflows again gets ever more spare capacity
+      nbr_over = self.neighbor_fn is not None and bool(new_nbr.did_buffer_overflow)
+      warm_over = self.warm_start is not None and bool(_warm_overflow(new_state[1]))
+      if nbr_over or warm_over:
+        # redo the chunk from the last good state with a bigger list (or
+        # energy state); a chunk that overflows again gets ever more capacity
         retries += 1
         if retries > 10:
-          raise RuntimeError('the neighbour list overflows however large it is made; '
-                             'the structure is exploding')
-        capacity = neighbor.idx.shape[-1] if neighbor.idx.ndim == 2 else neighbor.idx.size
-        neighbor = self.neighbor_fn.allocate(observe(state)[0],
-                                             extra_capacity=(retries - 1) * capacity // 2)
-        if self._rewarm is not None:
-          state = self._rewarm(state, neighbor)  # the energy state has the list's size
+          raise RuntimeError('the neighbour list (or the energy state) overflows however '
+                             'large it is made; the structure is exploding')
+        position = observe(state)[0]
+        if nbr_over:
+          capacity = neighbor.idx.shape[-1] if neighbor.idx.ndim == 2 else neighbor.idx.size
+          neighbor = self.neighbor_fn.allocate(position,
+                                               extra_capacity=(retries - 1) * capacity // 2)
+        if self.warm_start is not None:
+          # the energy state has the list's size; after its own overflow it grows
+          state = (state[0], self._new_warm(position, neighbor,
+                                            new_state[1] if warm_over else None))
         reallocations += 1
         continue
       retries = 0
@@ -416,6 +443,12 @@ class Equilibrator:
     history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
     return Result(position, bool(max_force <= self.force_tol), steps, max_force, e,
                   history, neighbor, reallocations, stop_reason)
+
+
+def _warm_overflow(warm):
+  if isinstance(warm, dict) and 'overflow' in warm:
+    return warm['overflow']
+  return jnp.zeros((), bool)
 
 
 def equilibrate(energy_fn: Callable, shift_fn: Callable, R, radii, free=None,

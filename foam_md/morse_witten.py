@@ -253,6 +253,19 @@ class _Problem:
     coupling = 0.5 * jnp.einsum('nk,nkl,nl->', f_pad, self.G, f_pad)
     return jnp.sum(jnp.where(self.con.mask, per_contact, 0.)) + coupling
 
+  def value_and_grad(self, f):
+    """``(Phi, dPhi/df)`` at ``f`` from one coupling product (the solver's
+    line search needs both at every trial point)."""
+    own, other = self._gather(self.coupling(f))
+    psi_j = jnp.where(self.pair, psi(f, self.R_j), 0.)
+    # 1/2 f.G.f = 1/2 sum_c f_c (own_c + other_c): each slot of a contact once
+    per_contact = psi(f, self.R_i) + psi_j - f * self.con.overlap + 0.5 * f * (own + other)
+    x_i = -dpsi(f, self.R_i) - own
+    x_j = jnp.where(self.pair, -dpsi(f, self.R_j) - other, 0.)
+    mask = self.con.mask
+    return (jnp.sum(jnp.where(mask, per_contact, 0.)),
+            jnp.where(mask, -(x_i + x_j + self.con.overlap), 0.))
+
   def bubble_energy(self, f, n):
     """E_i per bubble, ``[n]``."""
     def self_term(R):
@@ -274,28 +287,33 @@ class _Problem:
 
 def _pcg(matvec, b, inv_diag, tol, atol, maxiter):
   """Jacobi-preconditioned conjugate gradients from ``x = 0`` until
-  ``|r| <= max(tol |b|, atol)`` (2-norms); returns ``(x, iterations)``."""
+  ``|r| <= max(tol |b|, atol)`` (2-norms). Stops where a search direction has
+  curvature ``p.Ap <= 0`` (the matrix is not positive definite there).
+  Returns ``(x, iterations, nonpositive curvature met)``."""
   stop = jnp.maximum(tol ** 2 * jnp.vdot(b, b), atol ** 2)
   z = inv_diag * b
 
   def cond(state):
-    _, r, _, _, _, k = state
-    return (jnp.vdot(r, r) > stop) & (k < maxiter)
+    _, r, _, _, _, k, bad = state
+    return (jnp.vdot(r, r) > stop) & (k < maxiter) & ~bad
 
   def body(state):
-    x, r, z, p, rz, k = state
+    x, r, z, p, rz, k, _ = state
     Ap = matvec(p)
-    alpha = rz / jnp.vdot(p, Ap)
+    pAp = jnp.vdot(p, Ap)
+    bad = ~(pAp > 0)
+    alpha = jnp.where(bad, 0., rz / jnp.where(bad, 1., pAp))
     x = x + alpha * p
     r = r - alpha * Ap
     z = inv_diag * r
     rz_new = jnp.vdot(r, z)
     p = z + (rz_new / rz) * p
-    return x, r, z, p, rz_new, k + 1
+    return x, r, z, p, rz_new, k + 1, bad
 
-  state = (jnp.zeros_like(b), b, z, z, jnp.vdot(b, z), jnp.zeros((), jnp.int32))
-  x, *_, k = lax.while_loop(cond, body, state)
-  return x, k
+  state = (jnp.zeros_like(b), b, z, z, jnp.vdot(b, z), jnp.zeros((), jnp.int32),
+           jnp.zeros((), bool))
+  x, *_, k, bad = lax.while_loop(cond, body, state)
+  return x, k, bad
 
 
 def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
@@ -306,11 +324,11 @@ def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
     return jnp.where(mask, f - jnp.clip(f - g, 0., cap), 0.)
 
   def cond(state):
-    f, g, it, neg, _ = state
+    f, phi, g, it, neg, _ = state
     return (jnp.max(jnp.abs(projected_residual(f, g))) > tol) & (it < max_iterations)
 
   def body(state):
-    f, g, it, neg, n_cg = state
+    f, phi0, g, it, neg, n_cg = state
     # free variables: positive forces, or zero forces that want to grow;
     # forces at the cap that want to grow stay there
     free = mask & ((f > 0) | (g < 0)) & ~((f >= cap) & (g < 0))
@@ -321,31 +339,31 @@ def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
     rhs = jnp.where(free, -g, 0.)
     # inexact Newton: CG only as far as the step needs (relative residual
     # min(0.01, |g| / 100) keeps the outer convergence quadratic), and never
-    # below a thousandth of the final tolerance
+    # below a tenth of the final tolerance
     g_max = jnp.max(jnp.abs(projected_residual(f, g)))
-    d, k_cg = _pcg(matvec, rhs, 1. / h_diag, jnp.clip(0.01 * g_max, 1e-14, 0.01),
-                   1e-3 * tol, cg_iterations)
-    curvature = jnp.vdot(d, matvec(d))
-    bad = ~(curvature > 0) | ~jnp.all(jnp.isfinite(d)) | ~(jnp.vdot(g, d) < 0)
+    d, k_cg, curved_down = _pcg(matvec, rhs, 1. / h_diag, jnp.clip(0.01 * g_max, 1e-14, 0.01),
+                                0.1 * tol, cg_iterations)
+    bad = curved_down | ~jnp.all(jnp.isfinite(d)) | ~(jnp.vdot(g, d) < 0)
     d = jnp.where(bad, rhs / h_diag, d)
-    phi0 = problem.value(f)
     slack = 10. * eps * (jnp.abs(phi0) + 1.)
 
     def ls_cond(ls):
-      t, f_new, accepted, k = ls
-      return ~accepted & (k < 60)
+      return ~ls[4] & (ls[5] < 60)
 
     def ls_body(ls):
-      t, _, _, k = ls
+      t, _, _, _, _, k = ls
       f_new = jnp.where(mask, jnp.clip(f + t * d, 0., cap), 0.)
-      ok = problem.value(f_new) <= phi0 + 1e-4 * jnp.vdot(g, f_new - f) + slack
-      return t * 0.5, f_new, ok, k + 1
-    _, f_new, _, _ = lax.while_loop(ls_cond, ls_body, (jnp.ones((), f.dtype), f, False, 0))
-    return f_new, problem.grad(f_new), it + 1, neg | bad & (curvature <= 0), n_cg + k_cg
+      phi, g_new = problem.value_and_grad(f_new)
+      ok = phi <= phi0 + 1e-4 * jnp.vdot(g, f_new - f) + slack
+      return t * 0.5, f_new, phi, g_new, ok, k + 1
+    start = (jnp.ones((), f.dtype), f, phi0, g, False, 0)
+    _, f_new, phi, g_new, _, _ = lax.while_loop(ls_cond, ls_body, start)
+    return f_new, phi, g_new, it + 1, neg | curved_down, n_cg + k_cg
 
   zero = jnp.zeros((), jnp.int32)
-  state = (f0, problem.grad(f0), zero, jnp.zeros((), bool), zero)
-  f, g, it, neg, n_cg = lax.while_loop(cond, body, state)
+  phi0, g0 = problem.value_and_grad(f0)
+  state = (f0, phi0, g0, zero, jnp.zeros((), bool), zero)
+  f, _, g, it, neg, n_cg = lax.while_loop(cond, body, state)
   return f, projected_residual(f, g), it, neg, n_cg
 
 
@@ -392,7 +410,7 @@ def _touching_beyond_margin(problem: _Problem, f, capacity: int = 256):
 
 
 def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
-          cg_iterations, pairs_fn):
+          cg_iterations, step_tol, pairs_fn, bounded_slots):
   """Shared core: ``solve_fn(R, neighbor, **kw) -> Solution``, ``energy_fn``."""
   check_radii(radii, np.size(radii))
   radii = jnp.asarray(radii, dtype=float)
@@ -406,7 +424,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     return contacts_lib.all_contacts(displacement, R, radii, i, j, normals, offsets, margin,
                                      **kwargs)
 
-  def solve_problem(problem, f_init, reuse=None):
+  def solve_problem(problem, f_init, reuse=None, solve_tol=tol):
     # reuse: [c] where f_init belongs to the same contact (else the guess)
     con = problem.con
     if f_init is None:
@@ -416,7 +434,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
       if reuse is not None:
         f0 = jnp.where(reuse, f0, problem.initial_guess())
       f0 = jnp.where(con.mask, f0, 0.)
-    return _solve(problem, f0, tol, max_iterations, cg_iterations)
+    return _solve(problem, f0, solve_tol, max_iterations, cg_iterations)
 
   def solve_geometry(con, f_init):
     slots = build_slots(con, n, max_contacts)
@@ -445,23 +463,61 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     # envelope theorem: differentiate Phi at the fixed optimal forces
     return -problem.value(jax.lax.stop_gradient(f))
 
-  def init_state(R, neighbor=None):
-    """Warm-start state before the first solve: no contact is known."""
-    i, _ = pairs_fn(neighbor)
+  def init_state(R, neighbor=None, grow=None):
+    """Warm-start state before the first solve: no contact is known, no
+    slot table built, and the first solve is to the full tolerance.
+
+    Called on the host, it sizes the slot table from the data, as jax-md
+    sizes a neighbour list: the most candidate contacts of a bubble at ``R``
+    plus 4 (all-pairs: at most ``max_contacts``), or, after the state
+    ``grow`` overflowed, more than it had. Under a trace: ``max_contacts``.
+    """
+    i, j = pairs_fn(neighbor)
     c = i.shape[0] + n * normals.shape[0]
+    k = max_contacts
+    if not isinstance(R, jax.core.Tracer):
+      con = geometry(R, neighbor)
+      count = jnp.zeros(n, jnp.int32).at[con.i].add(con.mask)
+      count = count.at[jnp.where(con.is_wall, 0, con.j)].add(con.mask & ~con.is_wall)
+      k = int(jnp.max(count)) + 4
+      if grow is not None:
+        old = grow['slots'].contact.shape[1]
+        k = max(k, old + max(4, old // 4))
+      elif bounded_slots:
+        k = min(k, max_contacts)
+      k = max(k, 1)
     none = -2 * jnp.ones(c, jnp.int32)
-    return {'force': jnp.zeros(c, radii.dtype), 'i': none, 'j': none, 'wall': none}
+    table = jnp.full((n, k), c, jnp.int32)
+    zeros_c = jnp.zeros(c, jnp.int32)
+    slots = Slots(table, table < c, jnp.zeros_like(table), zeros_c, zeros_c, jnp.zeros((), bool))
+    return {'force': jnp.zeros(c, radii.dtype), 'i': none, 'j': none, 'wall': none,
+            'mask': jnp.zeros(c, bool), 'slots': slots, 'overflow': jnp.zeros((), bool),
+            'force_scale': jnp.zeros((), radii.dtype)}
 
   def energy_with_state(R, neighbor, state, **kwargs):
     """``(energy, state)``: the energy, its solve started from the forces of
     the previous call (contact by contact, where the same pair is at the same
-    index; a rebuilt neighbour list falls back to the single-contact guess)."""
+    index; a rebuilt neighbour list falls back to the single-contact guess).
+
+    The slot table is rebuilt only when the candidate contacts changed. The
+    solve stops at the residual ``step_tol * state['force_scale']`` (clipped to
+    ``[tol, 1e-3]``): a minimiser stores there the largest net force of its
+    last step, so that far from equilibrium a step solves only as accurately
+    as its forces need, and near it to the full tolerance."""
     con = geometry(R, neighbor, **kwargs)
-    slots = build_slots(jax.lax.stop_gradient(con), n, max_contacts)
+    fixed = jax.lax.stop_gradient(con)
+    same = (state['i'] == con.i) & (state['j'] == con.j) & (state['wall'] == con.wall)
+    k = state['slots'].contact.shape[1]
+    slots = lax.cond(jnp.all(same & (state['mask'] == fixed.mask)),
+                     lambda: state['slots'], lambda: build_slots(fixed, n, k))
     problem = _Problem(con, slots, radii)
-    reuse = (state['i'] == con.i) & (state['j'] == con.j) & (state['wall'] == con.wall)
-    f = jax.lax.stop_gradient(solve_problem(problem.stopped(), state['force'], reuse)[0])
-    new = jax.lax.stop_gradient({'force': f, 'i': con.i, 'j': con.j, 'wall': con.wall})
+    solve_tol = jnp.clip(step_tol * state['force_scale'], tol, max(tol, 1e-3))
+    f = jax.lax.stop_gradient(
+        solve_problem(problem.stopped(), state['force'], same, solve_tol)[0])
+    new = jax.lax.stop_gradient({'force': f, 'i': con.i, 'j': con.j, 'wall': con.wall,
+                                 'mask': fixed.mask, 'slots': slots,
+                                 'overflow': slots.overflow,
+                                 'force_scale': state['force_scale']})
     return -problem.value(f), new
 
   energy_fn.warm_start = (init_state, energy_with_state)
@@ -471,7 +527,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
 def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (),
                  margin: float = 0.2, max_contacts: Optional[int] = None,
                  tol: Optional[float] = None, max_iterations: int = 50,
-                 cg_iterations: int = 200):
+                 cg_iterations: int = 200, step_tol: float = 1e-3):
   """Morse-Witten energy over all pairs (small systems, no neighbour list).
 
   Args:
@@ -484,6 +540,10 @@ def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (),
     max_contacts: slots per bubble (default: all ``n - 1`` partners + walls).
     tol: residual tolerance (1e-12 in float64, 1e-5 in float32).
     max_iterations: bound on Newton iterations; cg_iterations: on CG per step.
+    step_tol: in a minimiser's steps (``warm_start``), each solve stops at the
+      residual ``step_tol`` times the largest net force of the last step
+      (never below ``tol``): the step's forces are then accurate to about 1 %
+      of themselves. 0 solves every step to ``tol``.
   Returns:
     ``(energy_fn, solve_fn)``: ``energy_fn(R, f_init=None, **kwargs)`` is
     sum_i E_i (gamma R0^2); ``solve_fn(R, f_init=None, **kwargs)`` returns the
@@ -497,7 +557,8 @@ def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (),
   i, j = contacts_lib.all_pairs(n)
   k = max_contacts or max(n - 1 + len(walls), 1)
   solve_fn, energy_fn = _make(displacement, radii, walls, margin, k, tol,
-                              max_iterations, cg_iterations, lambda _: (i, j))
+                              max_iterations, cg_iterations, step_tol, lambda _: (i, j),
+                              bounded_slots=max_contacts is None)
 
   def energy(R, f_init=None, **kwargs):
     return energy_fn(R, None, f_init=f_init, **kwargs)
@@ -514,7 +575,8 @@ def morse_witten_neighbor_list(displacement: Callable, box, radii,
                                walls: Sequence[Wall] = (), margin: float = 0.2,
                                max_contacts: int = 24, tol: Optional[float] = None,
                                max_iterations: int = 50, cg_iterations: int = 200,
-                               dr_threshold: float = 0.2, **neighbor_kwargs):
+                               step_tol: float = 1e-3, dr_threshold: float = 0.2,
+                               **neighbor_kwargs):
   """Morse-Witten energy on a jax-md ``OrderedSparse`` neighbour list.
 
   Arguments as :func:`morse_witten`; ``box``, ``dr_threshold`` and
@@ -531,6 +593,6 @@ def morse_witten_neighbor_list(displacement: Callable, box, radii,
   neighbor_fn = partition.neighbor_list(displacement, box, (2. + margin) * r_max,
                                         dr_threshold, **neighbor_kwargs)
   solve_fn, energy_fn = _make(displacement, radii, walls, margin, max_contacts, tol,
-                              max_iterations, cg_iterations,
-                              contacts_lib.neighbor_pairs)
+                              max_iterations, cg_iterations, step_tol,
+                              contacts_lib.neighbor_pairs, bounded_slots=False)
   return neighbor_fn, energy_fn, solve_fn

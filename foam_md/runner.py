@@ -67,7 +67,7 @@ def scene_from_config(cfg: dict, liquid_fraction=None) -> Scene:
     positions[i] += entry[1:]
   m = cfg['model']
   model = Model(m['name'], m['k'], m['alpha'], m['margin'], m['tol'], m['max_iterations'],
-                m['force_threshold'])
+                m['force_threshold'], m['step_tol'])
   externals = []
   for e in cfg['external']:
     if e['kind'] == 'harmonic_cage':

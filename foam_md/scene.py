@@ -51,6 +51,8 @@ class Model:
     max_iterations: Morse-Witten Newton iteration bound.
     force_threshold: contacts above this force are reported as outside the
       model's accurate range.
+    step_tol: Morse-Witten solve tolerance in a minimiser's steps, relative
+      to the largest net force of the last step (0: every step to ``tol``).
   """
   name: str = 'durian'
   k: float = 0.5
@@ -59,6 +61,7 @@ class Model:
   tol: Optional[float] = None
   max_iterations: int = 50
   force_threshold: float = 0.5
+  step_tol: float = 1e-3
 
   def __post_init__(self):
     if self.name not in ('durian', 'morse_witten'):
@@ -188,13 +191,14 @@ class Scene:
       else:
         self.neighbor_fn, contact, self._solve = mw_lib.morse_witten_neighbor_list(
             sp.displacement, box, radii, self.walls, margin=m.margin, tol=m.tol,
-            max_iterations=m.max_iterations, **kw)
+            max_iterations=m.max_iterations, step_tol=m.step_tol, **kw)
     else:
       if m.name == 'durian':
         pair = durian_lib.durian(sp.displacement, radii, m.k, m.alpha, self.walls)
       else:
         pair, solve = mw_lib.morse_witten(sp.displacement, radii, self.walls, margin=m.margin,
-                                          tol=m.tol, max_iterations=m.max_iterations)
+                                          tol=m.tol, max_iterations=m.max_iterations,
+                                          step_tol=m.step_tol)
         self._solve = lambda R, neighbor=None, **kw: solve(R, **kw)
 
       def contact(R, neighbor=None, **kwargs):

@@ -108,7 +108,7 @@ def measure(n, label, R, radii, box, fixed, models, relax_s):
     # first call compiles)
     kwargs = {}
     t = time.perf_counter()
-    state, _, _ = eq._init(Rj, nbr, kwargs)
+    state, _, _ = eq._init(Rj, nbr, eq._new_warm(Rj, nbr), kwargs)
     jax.block_until_ready(state)
     row['init_compile_s'] = time.perf_counter() - t
     t = time.perf_counter()

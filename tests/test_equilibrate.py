@@ -116,16 +116,17 @@ def test_interrupted_run_keeps_written_frames(tmp_path, fcc_cell):
 
 
 def test_warm_started_fire_follows_jax_md_fire(fcc_cell):
-  # the Morse-Witten minimiser threads the contact forces through FIRE; its
-  # steps must be jax-md's FIRE steps (solved from scratch every time)
+  # the Morse-Witten minimiser threads the contact forces through FIRE; with
+  # every step solved to the full tolerance (step_tol = 0) its steps must be
+  # jax-md's FIRE steps (solved from scratch every time)
   import jax
   from jax_md import minimize
   from foam_md.equilibrate import masked_force_fn
-  scene = Scene(fcc_cell, 1.0, model=Model('morse_witten'), fixed='outer')
+  scene = Scene(fcc_cell, 1.0, model=Model('morse_witten', step_tol=0.), fixed='outer')
   steps = 60
   warm = scene.equilibrate(max_steps=steps, chunk=steps, dt=0.05)
   # the warm-start path was the one used
-  assert scene.equilibrator(chunk=steps, dt=0.05)._rewarm is not None
+  assert scene.equilibrator(chunk=steps, dt=0.05).warm_start is not None
   cold_energy = lambda R: scene.energy_fn(R, None)  # no warm_start attribute
   force = masked_force_fn(cold_energy, scene.free)
   init, apply = minimize.fire_descent(force, scene.space.shift, dt_start=0.05, dt_max=0.2)
