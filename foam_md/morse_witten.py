@@ -477,8 +477,9 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     k = max_contacts
     if not isinstance(R, jax.core.Tracer):
       con = geometry(R, neighbor)
-      count = jnp.zeros(n, jnp.int32).at[con.i].add(con.mask)
-      count = count.at[jnp.where(con.is_wall, 0, con.j)].add(con.mask & ~con.is_wall)
+      pair = (con.mask & ~con.is_wall).astype(jnp.int32)
+      count = jnp.zeros(n, jnp.int32).at[con.i].add(con.mask.astype(jnp.int32))
+      count = count.at[jnp.where(con.is_wall, 0, con.j)].add(pair)
       k = int(jnp.max(count)) + 4
       if grow is not None:
         old = grow['slots'].contact.shape[1]

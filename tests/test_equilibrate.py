@@ -134,3 +134,26 @@ def test_warm_started_fire_follows_jax_md_fire(fcc_cell):
       jnp.asarray(fcc_cell))
   assert warm.steps == steps
   np.testing.assert_allclose(np.asarray(warm.position), np.asarray(state.position), atol=1e-10)
+
+
+def test_morse_witten_slot_table_regrows_when_contacts_form():
+  # an open 13-bubble cluster squeezed by a cage: at the start no pair is a
+  # candidate (slot table of 4 per bubble), at the end the centre has 12
+  # contacts. Each overflow redoes its chunk with a bigger table; the run ends
+  # where a solve from scratch at every step (no energy state) ends.
+  from foam_md.equilibrate import Equilibrator
+  R = structures.fcc_cluster(0.2).positions * 1.15
+  scene = Scene(R, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=1.9)],
+                neighbor_list=True)
+  eq = scene.equilibrator(chunk=50)
+  assert eq._new_warm(jnp.asarray(R), scene.allocate())['slots'].contact.shape == (13, 4)
+  result = scene.equilibrate(chunk=50)
+  assert result.converged and result.reallocations >= 2 and result.stop_reason is None
+  report = scene.analyse(result.position)
+  assert report['valid'] and max(sum(c['i'] == b or c.get('j') == b for c in report['contacts'])
+                                 for b in range(13)) == 12
+  plain = Scene(R, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=1.9)])
+  cold = Equilibrator(lambda R, **kw: plain.energy_fn(R, None, **kw), plain.space.shift,
+                      plain.radii, chunk=50, dt=0.05).run(R)
+  assert cold.converged
+  np.testing.assert_allclose(np.asarray(result.position), np.asarray(cold.position), atol=1e-9)
