@@ -78,6 +78,7 @@ SCHEMA = {
     'sweep': {
         'r0': (NUMBER_OR_LIST, None),
         'liquid_fraction': (NUMBER_OR_LIST, None),
+        'batch': (bool, False),
     },
     'output': {
         'trajectory': (bool, True),
@@ -264,6 +265,8 @@ def validate(raw: dict) -> dict:
     raise FoamInputError('sweep.r0: needs an [[external]] of kind "harmonic_cage"')
   if sweep['r0'] is not None and sweep['liquid_fraction'] is not None:
     raise FoamInputError('sweep: give one of r0 or liquid_fraction')
+  if sweep['batch'] and sweep['r0'] is None:
+    raise FoamInputError('sweep.batch: only an r0 sweep runs as one batch')
   for key in ('r0', 'liquid_fraction'):
     if isinstance(sweep[key], (int, float)):
       sweep[key] = [sweep[key]]

@@ -27,7 +27,7 @@ with a ``'force_scale'`` entry gets the largest net force on a free bubble
 stored there after each evaluation, so that the energy can solve the next
 step only as accurately as its forces need (Morse-Witten's ``step_tol``).
 The state is made on the host (``init_state`` may size its arrays from the
-data, as a neighbour list does); a dict state whose ``'overflow'`` entry turns
+data, as a neighbour list does, but holds nothing else of ``R``); a dict state whose ``'overflow'`` entry turns
 True ran out of capacity: the chunk is redone from the last good state with
 ``init_state(R, neighbor, grow=previous state)``, as for a neighbour list.
 """
@@ -347,6 +347,9 @@ class Equilibrator:
 
     self._run_chunk = jax.jit(run_chunk)
     self._init = jax.jit(init)
+    # a parameter sweep as one batch: every point advances in the same chunk
+    self._run_chunk_batch = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, 0, 0)))
+    self._init_batch = jax.jit(jax.vmap(init, in_axes=(None, None, 0, 0)))
 
   def _new_warm(self, R, neighbor, grow=None):
     """A fresh energy state at ``R`` (``()`` for an energy without one);
@@ -443,6 +446,83 @@ class Equilibrator:
     history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
     return Result(position, bool(max_force <= self.force_tol), steps, max_force, e,
                   history, neighbor, reallocations, stop_reason)
+
+
+  def run_batch(self, R, max_steps: int = 100_000, stop_fn: Optional[Callable] = None,
+                **batched_kwargs) -> list:
+    """Equilibrate from ``R`` ``[n, 3]`` once per value of the traced energy
+    parameters, all points at once: ``batched_kwargs`` are ``[b]`` arrays (e.g.
+    ``r0=[0.5, 0.7, 0.9]``) and one compiled, vmapped chunk advances the ``b``
+    runs together (a point that converged, or that ``stop_fn(R) -> reason``
+    stopped, takes no more steps). All pairs only (no neighbour list).
+    Returns one :class:`Result` per point."""
+    if self.neighbor_fn is not None:
+      raise FoamInputError('a batched sweep needs all pairs: this scene uses a neighbour list')
+    if max_steps < 0:
+      raise FoamInputError(f'max_steps must be >= 0, got {max_steps}')
+    kw = {k: jnp.asarray(v) for k, v in batched_kwargs.items()}
+    sizes = {v.shape for v in kw.values()}
+    if len(sizes) != 1 or len(next(iter(sizes))) != 1:
+      raise FoamInputError('batched parameters must be 1-d arrays of one length, got shapes '
+                           + ', '.join(f'{k} {v.shape}' for k, v in kw.items()))
+    b = next(iter(sizes))[0]
+    R = jnp.asarray(R)
+
+    def stack(states):
+      return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
+
+    def member(tree, m):
+      return jax.tree_util.tree_map(lambda x: x[m], tree)
+    warm = stack([self._new_warm(R, None)] * b)
+    state, (maxf, meanf), e = self._init_batch(R, None, warm, kw)
+    maxf, meanf, e = np.asarray(maxf), np.asarray(meanf), np.asarray(e)
+    steps, reallocations = np.zeros(b, int), np.zeros(b, int)
+    records = [[np.array([[0, maxf[m], meanf[m], e[m]]])] for m in range(b)]
+    reasons = [None] * b
+    retries = 0
+
+    def active():
+      return (steps < max_steps) & ~(maxf <= self.force_tol) & np.array([r is None for r in reasons])
+    while active().any():
+      budget = np.where(active(), np.minimum(self.chunk, max_steps - steps), 0)
+      new_state, _, k, new_maxf, hist, new_e = self._run_chunk_batch(state, None, budget, kw)
+      over = (np.asarray(_warm_overflow(new_state[1])) if self.warm_start is not None
+              else np.zeros(b, bool))
+      if over.any():
+        retries += 1
+        if retries > 10:
+          raise RuntimeError('the energy state overflows however large it is made; '
+                             'the structure is exploding')
+        # a fresh state carries nothing of R but its size, so the batch takes
+        # the largest of its members' grown states for all of them
+        grown = [self._new_warm(self._observe(member(state, m))[0], None, member(new_state[1], m))
+                 for m in np.flatnonzero(over)]
+        largest = max(grown, key=lambda g: sum(x.size for x in jax.tree_util.tree_leaves(g)))
+        state = (state[0], stack([largest] * b))
+        reallocations += over
+        continue
+      retries = 0
+      state, k, maxf, e = new_state, np.asarray(k), np.asarray(new_maxf), np.asarray(new_e)
+      hist = np.asarray(hist)
+      for m in np.flatnonzero(k):
+        rows = np.column_stack([np.arange(steps[m] + 1, steps[m] + k[m] + 1), hist[m, :k[m]],
+                                np.full(k[m], np.nan)])
+        rows[-1, 3] = e[m]
+        records[m].append(rows)
+        if not np.isfinite(maxf[m]):
+          reasons[m] = 'the forces are not finite'
+        elif stop_fn is not None:
+          reasons[m] = stop_fn(self._observe(member(state, m))[0],
+                               **{key: v[m] for key, v in kw.items()})
+      steps += k
+    results = []
+    for m in range(b):
+      table = np.concatenate(records[m])
+      history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
+      results.append(Result(self._observe(member(state, m))[0], bool(maxf[m] <= self.force_tol),
+                            int(steps[m]), float(maxf[m]), float(e[m]), history, None,
+                            int(reallocations[m]), reasons[m]))
+    return results
 
 
 def _warm_overflow(warm):

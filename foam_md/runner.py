@@ -135,7 +135,8 @@ def run_config(cfg: dict, out_dir, overwrite: bool = False, log=print) -> dict:
   scene = None
   points = []
   writer = None
-  for value in values:
+  batch = None
+  for index, value in enumerate(values):
     if scene is None or parameter == 'liquid_fraction':
       scene = scene_from_config(cfg, value if parameter == 'liquid_fraction' else None)
       timings.setdefault('structure', time.perf_counter() - t)
@@ -148,8 +149,16 @@ def run_config(cfg: dict, out_dir, overwrite: bool = False, log=print) -> dict:
       writer.template = scene.to_atoms()
     kwargs = {'r0': value} if parameter == 'r0' else {}
     t_run = time.perf_counter()
-    # a sweep logs one frame per point, a single run one per chunk
-    result = _equilibrate(scene, cfg, writer if parameter is None else None, **kwargs)
+    if sweep['batch'] and batch is None:
+      eq = cfg['equilibrate']
+      batch = scene.equilibrate_batch(method=eq['method'], force_tol=eq['force_tol'],
+                                      max_steps=eq['max_steps'], chunk=eq['chunk'], dt=eq['dt'],
+                                      step=eq['step'], r0=np.asarray(values, float))
+    if batch is not None:
+      result = batch[index]
+    else:
+      # a sweep logs one frame per point, a single run one per chunk
+      result = _equilibrate(scene, cfg, writer if parameter is None else None, **kwargs)
     timings.setdefault('first_run_with_compile', time.perf_counter() - t_run)
     point = _point(scene, result, **kwargs)
     if parameter is not None:

@@ -273,6 +273,24 @@ class Scene:
     return eq.run(R, max_steps, on_chunk=on_chunk, progress=progress, stop_fn=stop_fn,
                   **energy_kwargs)
 
+  def equilibrate_batch(self, positions=None, method='fire', force_tol=None,
+                        max_steps=100_000, chunk=500, dt=None, step=None, **batched_kwargs):
+    """:meth:`equilibrate` once per value of ``[b]`` arrays of traced
+    parameters (e.g. ``r0=[0.5, 0.9]``), all points in one vmapped compiled
+    chunk (:meth:`~foam_md.equilibrate.Equilibrator.run_batch`; all pairs
+    only). Returns one :class:`~foam_md.equilibrate.Result` per point."""
+    if dt is None and method in ('fire', 'overdamped'):
+      dt = DEFAULT_DT[self.model.name]
+    eq = self.equilibrator(method, force_tol, chunk, dt, step)
+    R = jnp.asarray(self.positions if positions is None else positions)
+    stop_fn = None
+    if self.model.name == 'morse_witten':
+      def stop_fn(R, **kwargs):
+        sol = self.evaluate(R, None, **kwargs)[3]
+        return None if sol.valid else 'left the Morse-Witten range: ' + _validity(
+            sol, self.radii, self.model)['validity_reason']
+    return eq.run_batch(R, max_steps, stop_fn=stop_fn, **batched_kwargs)
+
   # -- analysis -------------------------------------------------------------
 
   def _evaluate(self, R, neighbor, kwargs):

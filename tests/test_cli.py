@@ -3,6 +3,7 @@ non-zero exit, nothing is overwritten without --force, and runs end to end."""
 import json
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +70,8 @@ BAD = [
     ('sweep of a liquid fraction a kind lacks', PAIR + '\n[sweep]\nliquid_fraction = [0.1, 0.2]\n',
      'sweep.liquid_fraction: kind "positions" has no liquid fraction'),
     ('sweep value out of range', PAIR + '\n[sweep]\nr0 = [0.5, -0.1]\n', 'sweep.r0[1]: must be >= 0'),
+    ('batch without an r0 sweep', PAIR + '\n[sweep]\nbatch = true\n',
+     'sweep.batch: only an r0 sweep runs as one batch'),
     ('spacing and liquid fraction', '[model]\nname = "durian"\n[structure]\nkind = "fcc_cluster"\n'
      'spacing = 1.9\nliquid_fraction = 0.2\n', 'give either spacing or liquid_fraction'),
     ('float32 tolerance', PAIR.replace('force_tol = 1e-12', 'force_tol = 1e-12\nfloat32 = true'),
@@ -209,3 +212,18 @@ def test_structure_file_is_read_relative_to_the_config(tmp_path, capsys, monkeyp
   assert results['n_bubbles'] == 13 and results['fixed'] == [False] + [True] * 12
   # the undisturbed cell is in equilibrium: evaluated only, and converged
   assert results['steps'] == 0 and results['converged']
+
+
+def test_batched_r0_sweep_matches_the_sequential_sweep(tmp_path):
+  from foam_md.runner import run_config
+  # sweep.batch runs the points as one vmapped chunk; every point ends where
+  # its own run ends, on the analytic Durian r* = (r0 + 1/2) / 1.5
+  text = PAIR + '\n[sweep]\nr0 = [0.5, 0.8, 0.95]\n'
+  runs = {}
+  for batch in (False, True):
+    cfg = config.validate(tomllib.loads(text + f'batch = {str(batch).lower()}\n'))
+    runs[batch] = run_config(cfg, tmp_path / f'batch_{batch}', log=lambda *_: None)
+  for a, b, r0 in zip(runs[False]['sweep'], runs[True]['sweep'], (0.5, 0.8, 0.95)):
+    assert a['converged'] and b['converged'] and a['steps'] == b['steps']
+    np.testing.assert_array_equal(a['positions'], b['positions'])
+    assert abs(b['positions'][1][0] - (r0 + 0.5) / 1.5) < 1e-11

@@ -157,3 +157,17 @@ def test_morse_witten_slot_table_regrows_when_contacts_form():
                       plain.radii, chunk=50, dt=0.05).run(R)
   assert cold.converged
   np.testing.assert_allclose(np.asarray(result.position), np.asarray(cold.position), atol=1e-9)
+
+
+def test_batched_morse_witten_runs_match_their_own_runs():
+  # one vmapped chunk for two cage radii, from an open cluster whose slot
+  # table (4 per bubble at the start) must grow for both points
+  R = structures.fcc_cluster(0.2).positions * 1.15
+  scene = Scene(R, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=1.9)])
+  r0 = np.array([1.9, 2.0])
+  batch = scene.equilibrate_batch(chunk=50, r0=r0)
+  for result, r in zip(batch, r0):
+    own = scene.equilibrate(chunk=50, r0=r)
+    assert result.converged and own.converged and result.reallocations >= 1
+    assert result.steps == own.steps
+    np.testing.assert_allclose(np.asarray(result.position), np.asarray(own.position), atol=1e-12)
