@@ -54,8 +54,27 @@ def _wall_energy(radii, walls, k, alpha):
   return energy
 
 
+def _moving_pairs(fixed):
+  """``[b, 2]`` pairs ``i < j`` with at least one free bubble."""
+  i, j = np.triu_indices(len(fixed), 1)
+  keep = ~(fixed[i] & fixed[j])
+  return np.stack([i[keep], j[keep]], axis=1)
+
+
+def _mask_fixed_pairs(fixed):
+  """jax-md ``custom_mask_function`` dropping pairs of two fixed bubbles
+  from a dense neighbour list ``[n, m]`` (padding index ``n``)."""
+  n = len(fixed)
+  fixed_pad = jnp.asarray(np.append(fixed, False))
+
+  def mask_fn(idx):
+    both = fixed_pad[:n, None] & fixed_pad[jnp.minimum(idx, n)]
+    return jnp.where(both, n, idx)
+  return mask_fn
+
+
 def durian(displacement: Callable, radii, k: float = 0.5, alpha: float = 2.0,
-           walls: Sequence[Wall] = ()) -> Callable:
+           walls: Sequence[Wall] = (), fixed=None) -> Callable:
   """Durian energy over all pairs (no neighbour list; for small systems).
 
   Args:
@@ -64,6 +83,9 @@ def durian(displacement: Callable, radii, k: float = 0.5, alpha: float = 2.0,
     k: spring constant k_D.
     alpha: exponent of the energy in the overlap.
     walls: planar walls, each a contact of every bubble.
+    fixed: optional ``[n]`` bool, bubbles that never move: pairs of two fixed
+      bubbles (a constant energy) are left out of the work (``smap.bond``
+      over the other pairs), so the energy is the full one minus that constant.
   Returns:
     ``energy_fn(R, **kwargs)`` with ``R`` ``[n, 3]``; kwargs reach the
     displacement function (e.g. ``box``).
@@ -71,8 +93,14 @@ def durian(displacement: Callable, radii, k: float = 0.5, alpha: float = 2.0,
   _check(radii, k, alpha)
   radii = jnp.asarray(radii, dtype=float)
   metric = jmd_space.canonicalize_displacement_or_metric(displacement)
-  pair_energy = smap.pair(durian_pair, metric, sigma=(jnp.add, radii),
-                          k=k, alpha=alpha, ignore_unused_parameters=True)
+  if fixed is not None and np.any(fixed):
+    bonds = _moving_pairs(np.asarray(fixed, bool))
+    pair_energy = smap.bond(durian_pair, metric, jnp.asarray(bonds, jnp.int32),
+                            sigma=radii[bonds[:, 0]] + radii[bonds[:, 1]], k=k, alpha=alpha,
+                            ignore_unused_parameters=True)
+  else:
+    pair_energy = smap.pair(durian_pair, metric, sigma=(jnp.add, radii),
+                            k=k, alpha=alpha, ignore_unused_parameters=True)
   wall_energy = _wall_energy(radii, walls, k, alpha)
 
   def energy_fn(R, **kwargs):
@@ -82,7 +110,7 @@ def durian(displacement: Callable, radii, k: float = 0.5, alpha: float = 2.0,
 
 def durian_neighbor_list(displacement: Callable, box, radii, k: float = 0.5,
                          alpha: float = 2.0, walls: Sequence[Wall] = (),
-                         dr_threshold: float = 0.2, **neighbor_kwargs):
+                         dr_threshold: float = 0.2, fixed=None, **neighbor_kwargs):
   """Durian energy on a jax-md neighbour list.
 
   Args:
@@ -93,6 +121,9 @@ def durian_neighbor_list(displacement: Callable, box, radii, k: float = 0.5,
     radii: ``[n]`` bubble radii; the list cutoff is ``2 max(R)``.
     dr_threshold: neighbour-list skin (length); the list is rebuilt when a
       bubble has moved more than half of it.
+    fixed: optional ``[n]`` bool, bubbles that never move: the list leaves out
+      pairs of two fixed bubbles (jax-md ``custom_mask_function``), so the
+      energy is the full one minus their constant energy.
     neighbor_kwargs: passed to ``partition.neighbor_list`` (e.g.
       ``capacity_multiplier``, ``disable_cell_list``).
   Returns:
@@ -101,6 +132,8 @@ def durian_neighbor_list(displacement: Callable, box, radii, k: float = 0.5,
   _check(radii, k, alpha)
   radii = jnp.asarray(radii, dtype=float)
   neighbor_kwargs.setdefault('format', partition.OrderedSparse)
+  if fixed is not None and np.any(fixed):
+    neighbor_kwargs['custom_mask_function'] = _mask_fixed_pairs(np.asarray(fixed, bool))
   # a Python float: jax-md keeps the cutoff as the list's static cell_size,
   # and an array there breaks the comparison of two lists' pytree structure
   # (a second scene's jitted minimiser then fails to trace)

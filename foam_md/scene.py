@@ -11,6 +11,7 @@ result: contacts with forces, energies, pressure, validity.
     result = scene.equilibrate()
     report = scene.analyse(result.position)
 """
+import dataclasses
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -229,6 +230,36 @@ class Scene:
         return total, state
       energy_fn.warm_start = (init_state, energy_with_state)
     self.energy_fn = energy_fn
+    self._build_moving()
+
+  def _build_moving(self):
+    """Durian with fixed bubbles: the minimiser's energy leaves out the pairs
+    of two fixed bubbles (their energy is constant), and gets that constant
+    as the traced ``fixed_energy``; the analysis keeps every pair."""
+    self._moving = None
+    m, sp, radii = self.model, self.space, jnp.asarray(self.radii)
+    if m.name != 'durian' or self.free.all():
+      return
+    if self.uses_neighbor_list:
+      kw, box = self._neighbor_kwargs()
+      neighbor_fn, contact = durian_lib.durian_neighbor_list(
+          sp.displacement, box, radii, m.k, m.alpha, self.walls, fixed=~self.free, **kw)
+    else:
+      neighbor_fn, pair = None, durian_lib.durian(sp.displacement, radii, m.k, m.alpha,
+                                                  self.walls, fixed=~self.free)
+      contact = lambda R, neighbor=None, **kwargs: pair(R, **kwargs)
+
+    def energy_fn(R, neighbor=None, fixed_energy=0., **kwargs):
+      total = contact(R, neighbor, **kwargs) + fixed_energy
+      if self.external_energy is not None:
+        total = total + self.external_energy(R, **kwargs)
+      return total
+
+    def fixed_energy(R):
+      R = jnp.asarray(R)
+      moving = contact(R, neighbor_fn.allocate(R) if neighbor_fn else None)
+      return float(self.contact_energy(R, self.allocate(R))) - float(moving)
+    self._moving = (neighbor_fn, energy_fn, fixed_energy)
 
   def allocate(self, R=None):
     """A neighbour list for positions ``R`` (None when all pairs are used)."""
@@ -243,14 +274,17 @@ class Scene:
     settings (cached: repeated runs and sweeps compile once)."""
     key = (method, force_tol, chunk, dt, step)
     if key not in self._equilibrators:
-      energy = self.energy_fn
-      if self.neighbor_fn is None:
-        energy = lambda R, **kw: self.energy_fn(R, None, **kw)
-        if hasattr(self.energy_fn, 'warm_start'):
-          energy.warm_start = self.energy_fn.warm_start
+      energy_fn, neighbor_fn = self.energy_fn, self.neighbor_fn
+      if self._moving is not None:
+        neighbor_fn, energy_fn = self._moving[:2]
+      energy = energy_fn
+      if neighbor_fn is None:
+        energy = lambda R, **kw: energy_fn(R, None, **kw)
+        if hasattr(energy_fn, 'warm_start'):
+          energy.warm_start = energy_fn.warm_start
       self._equilibrators[key] = Equilibrator(
           energy, self.space.shift, jnp.asarray(self.radii), self.free, method, force_tol,
-          chunk, self.neighbor_fn, dt, step)
+          chunk, neighbor_fn, dt, step)
     return self._equilibrators[key]
 
   def equilibrate(self, positions=None, method='fire', force_tol=None, max_steps=100_000,
@@ -270,8 +304,13 @@ class Scene:
         sol = self.evaluate(R, neighbor, **energy_kwargs)[3]
         return None if sol.valid else 'left the Morse-Witten range: ' + _validity(
             sol, self.radii, self.model)['validity_reason']
-    return eq.run(R, max_steps, on_chunk=on_chunk, progress=progress, stop_fn=stop_fn,
-                  **energy_kwargs)
+    if self._moving is None:
+      return eq.run(R, max_steps, on_chunk=on_chunk, progress=progress, stop_fn=stop_fn,
+                    **energy_kwargs)
+    result = eq.run(R, max_steps, on_chunk=on_chunk, progress=progress, stop_fn=stop_fn,
+                    fixed_energy=self._moving[2](R), **energy_kwargs)
+    # its list lacks the fixed pairs: the analysis allocates a full one
+    return dataclasses.replace(result, neighbor=None)
 
   def equilibrate_batch(self, positions=None, method='fire', force_tol=None,
                         max_steps=100_000, chunk=500, dt=None, step=None, **batched_kwargs):
@@ -289,6 +328,9 @@ class Scene:
         sol = self.evaluate(R, None, **kwargs)[3]
         return None if sol.valid else 'left the Morse-Witten range: ' + _validity(
             sol, self.radii, self.model)['validity_reason']
+    if self._moving is not None:
+      b = len(np.atleast_1d(next(iter(batched_kwargs.values()))))
+      batched_kwargs['fixed_energy'] = np.full(b, self._moving[2](R))
     return eq.run_batch(R, max_steps, stop_fn=stop_fn, **batched_kwargs)
 
   # -- analysis -------------------------------------------------------------

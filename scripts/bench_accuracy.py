@@ -11,6 +11,9 @@ Knobs and references (errors against exact results, see shared/physics.md):
   * equilibration force tolerance ``force_tol``: two Morse-Witten bubbles in
     the harmonic cage (k_p = 1, r0 = 0.9) against the Lambert W position r*.
   * minimiser (FIRE, the original steepest descent, overdamped): same scene.
+  * Morse-Witten ``step_tol`` (solve tolerance of a minimiser step relative
+    to the last net force): a displaced fcc crystal relaxed to force_tol
+    1e-10, energy per bubble against the analytic crystal.
   * float32 against float64: both scenes, in a float32 subprocess.
   * neighbour-list skin: a 1000-bubble Durian random packing relaxed to
     force_tol 1e-8, energy against a run with a tight force tolerance.
@@ -121,6 +124,18 @@ def run_all(quick, float32=False):
                      note=f'{res.steps} steps, converged={res.converged}'))
   if float32:
     return rows
+  # --- Morse-Witten step tolerance: a displaced fcc crystal relaxed back to
+  # force_tol 1e-10, energy per bubble against the analytic crystal
+  R, radii, box = structures.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
+  R = R + np.random.default_rng(1).normal(scale=0.02, size=R.shape)
+  for step_tol in ([0., 1e-3, 1e-1] if quick else [0., 1e-4, 1e-3, 1e-2, 1e-1]):
+    scene = Scene(R, radii, box, Model('morse_witten', step_tol=step_tol))
+    t, res = _time(lambda: scene.equilibrate(), repeat=1 if quick else 2)
+    e = scene.analyse(res.position)['energy']['contacts'] / len(R)
+    rows.append(dict(knob='MW step_tol', setting=f'{step_tol:g}', dtype=label, time_s=t,
+                     error=abs(e - e_ref) / e_ref, error_kind='rel. fcc energy after relaxing',
+                     default=step_tol == 1e-3,
+                     note=f'{res.steps} FIRE steps, converged={res.converged}'))
   # --- neighbour-list skin: Durian random packing
   n = 300 if quick else 1000
   R, radii, box = structures.to_arrays(structures.random_packing(n, 0.2, 0.1, seed=3))

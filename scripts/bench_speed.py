@@ -308,6 +308,30 @@ def savings(quick):
   b = step_time(s_free)
   out.append(dict(saving='fixed cage (12 bubbles held) vs all 13 free in a cage, 13-cell morse_witten, per step',
                   with_s=a, without_s=b))
+  # pairs of two fixed bubbles: left out of the minimiser's Durian energy
+  # (smap.bond over the other pairs; a masked neighbour list) vs the full energy
+  from foam_md.equilibrate import Equilibrator
+
+  def eq_step_time(eq, R, steps=200):
+    eq.run(R, max_steps=steps)
+    t = time.perf_counter()
+    r = eq.run(R, max_steps=steps)
+    return (time.perf_counter() - t) / max(r.steps, 1)
+  slab_n = 1000 if not quick else 300
+  slab_R, slab_radii, slab_box = structures.to_arrays(structures.random_packing(slab_n, 0.2, 0.1, seed=2))
+  slab_R = np.asarray(Scene(slab_R, slab_radii, slab_box, Model('durian')).equilibrate(
+      max_steps=300, force_tol=1e-6).position)
+  slab_fixed = slab_R[:, 2] % slab_box[2, 2] < 0.75 * slab_box[2, 2]
+  for label, sc in ((f'13-cell durian, 12 of 13 fixed', Scene(cell, 1.0, model=Model('durian'), fixed='outer')),
+                    (f'N={slab_n} durian periodic, 3/4 fixed (a slab)',
+                     Scene(slab_R, slab_radii, slab_box, Model('durian'), fixed=slab_fixed))):
+    a = step_time(sc)
+    full = (lambda R, nbr, **kw: sc.energy_fn(R, nbr, **kw)) if sc.neighbor_fn else (
+        lambda R, **kw: sc.energy_fn(R, None, **kw))
+    b = eq_step_time(Equilibrator(full, sc.space.shift, sc.radii, sc.free, force_tol=1e-30,
+                                  chunk=200, neighbor_fn=sc.neighbor_fn, dt=0.1), sc.positions)
+    out.append(dict(saving=f'pairs of two fixed bubbles left out, {label}, per step',
+                    with_s=a, without_s=b))
   n = 1000 if not quick else 300
   atoms = structures.random_packing(n, 0.2, 0.1, seed=1)
   R, radii, box = structures.to_arrays(atoms)
@@ -331,6 +355,22 @@ def savings(quick):
   b = (time.perf_counter() - t) / len(values)
   out.append(dict(saving=f'one compilation for an r0 sweep ({len(values)} points), per point incl. compile',
                   with_s=a, without_s=b))
+  # the sweep as one vmapped batch against one compilation run point by point
+  for model in ('durian', 'morse_witten'):
+    for points in (5, 64):
+      values = np.linspace(0.5, 0.99, points)
+      t = time.perf_counter()
+      sc = Scene(pair, 1.0, model=Model(model), externals=[HarmonicCage(r0=0.9)])
+      sc.equilibrate_batch(force_tol=1e-12, r0=values)
+      a = (time.perf_counter() - t) / points
+      t = time.perf_counter()
+      sc = Scene(pair, 1.0, model=Model(model), externals=[HarmonicCage(r0=0.9)])
+      for r0 in values:
+        sc.equilibrate(force_tol=1e-12, r0=r0)
+      b = (time.perf_counter() - t) / points
+      out.append(dict(saving=f'r0 sweep as one vmapped batch vs one compilation point by point, '
+                             f'2-bubble {model}, {points} points, per point incl. compile',
+                      with_s=a, without_s=b))
   for row in out:
     print(json.dumps(row), flush=True)
   return out

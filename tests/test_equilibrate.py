@@ -171,3 +171,27 @@ def test_batched_morse_witten_runs_match_their_own_runs():
     assert result.converged and own.converged and result.reallocations >= 1
     assert result.steps == own.steps
     np.testing.assert_allclose(np.asarray(result.position), np.asarray(own.position), atol=1e-12)
+
+
+@pytest.mark.parametrize('neighbor_list', [False, True])
+def test_durian_minimiser_skips_pairs_of_fixed_bubbles(neighbor_list):
+  # the 13-cell with 12 fixed bubbles: the minimiser's energy has the 12
+  # pairs of the free centre (not all 78), plus the fixed pairs' constant; it
+  # takes the same steps as the full energy and reports the full energy
+  from foam_md.equilibrate import Equilibrator
+  R = structures.fcc_cluster(0.2).positions.copy()
+  R[0] += [0.08, 0.05, -0.03]
+  scene = Scene(R, 1.0, model=Model('durian'), fixed='outer', neighbor_list=neighbor_list)
+  neighbor_fn, moving, fixed_energy = scene._moving
+  if neighbor_list:
+    assert int(np.sum(neighbor_fn.allocate(jnp.asarray(R)).idx[1] < 13)) == 12
+  full = lambda R, *nbr, **kw: scene.energy_fn(R, *(nbr or (None,)), **kw)
+  reference = Equilibrator(full, scene.space.shift, scene.radii, scene.free, force_tol=1e-12,
+                           neighbor_fn=scene.neighbor_fn, dt=0.1).run(R)
+  result = scene.equilibrate(force_tol=1e-12)
+  assert result.converged and result.steps == reference.steps
+  np.testing.assert_allclose(np.asarray(result.position), np.asarray(reference.position),
+                             atol=1e-14)
+  assert result.energy == pytest.approx(reference.energy, rel=1e-13)
+  assert result.energy == pytest.approx(scene.analyse(result.position)['energy']['total'], rel=1e-13)
+  assert fixed_energy(R) > 0
