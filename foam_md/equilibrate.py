@@ -42,6 +42,7 @@ from jax import lax
 from jax_md import dataclasses, minimize, simulate
 
 from foam_md.errors import FoamInputError
+from foam_md.neighbors import ListKeeper
 
 METHODS = ('fire', 'descent', 'overdamped')
 
@@ -70,9 +71,9 @@ class History:
 class Result:
   """Outcome of :func:`equilibrate`. ``position`` ``[n, 3]``; ``steps`` taken;
   ``max_force`` at the end; ``energy`` at the end; ``neighbor`` the final
-  neighbour list (or None); ``reallocations`` of the neighbour list;
-  ``stop_reason`` why a run stopped before converging or using its budget
-  (None otherwise)."""
+  neighbour list (or None); ``reallocations`` of the neighbour list or of
+  the energy state (the Morse-Witten slot table); ``stop_reason`` why a run
+  stopped before converging or using its budget (None otherwise)."""
   position: jnp.ndarray
   converged: bool
   steps: int
@@ -287,6 +288,8 @@ class Equilibrator:
     if chunk <= 0:
       raise FoamInputError(f'chunk must be > 0, got {chunk}')
     self.neighbor_fn, self.chunk, self.force_tol = neighbor_fn, chunk, force_tol
+    # lists for new runs keep the structure of the last one (no recompilation)
+    self._lists = ListKeeper(neighbor_fn) if neighbor_fn is not None else None
     use_nbr = neighbor_fn is not None
 
     def energy(R, neighbor=None, **kwargs):
@@ -387,7 +390,7 @@ class Equilibrator:
         if bool(neighbor.did_buffer_overflow):
           neighbor, reallocations = None, 1
       if neighbor is None:
-        neighbor = self.neighbor_fn.allocate(R)
+        neighbor = self._lists.at(R)
     observe, chunk = self._observe, self.chunk
     state, (max_force, mean_force), e = self._init(R, neighbor, self._new_warm(R, neighbor), kw)
     max_force, mean_force, e = float(max_force), float(mean_force), float(e)
@@ -413,8 +416,8 @@ class Equilibrator:
         position = observe(state)[0]
         if nbr_over:
           capacity = neighbor.idx.shape[-1] if neighbor.idx.ndim == 2 else neighbor.idx.size
-          neighbor = self.neighbor_fn.allocate(position,
-                                               extra_capacity=(retries - 1) * capacity // 2)
+          neighbor = self._lists.at(position, fresh=True,
+                                    extra_capacity=(retries - 1) * capacity // 2)
         if self.warm_start is not None:
           # the energy state has the list's size; after its own overflow it grows
           state = (state[0], self._new_warm(position, neighbor,
@@ -442,6 +445,8 @@ class Equilibrator:
         bar.set_postfix(max_force=f'{max_force:.2e}')
     if bar is not None:
       bar.close()
+    if self._lists is not None:
+      self._lists.keep(neighbor)
     table = np.concatenate(records)
     history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
     return Result(position, bool(max_force <= self.force_tol), steps, max_force, e,

@@ -18,13 +18,20 @@ stationarity conditions of the convex function
 and ``f_c = 0`` with ``dPhi/df_c >= 0`` is a contact that has opened. We solve it
 with a projected Newton method (Bertsekas 1982): the Hessian ``diag(psi'') +
 G`` is sparse (blocks per bubble), so each Newton direction comes from
-preconditioned conjugate gradients (``jax.scipy.sparse.linalg.cg``, matrix-free);
+preconditioned conjugate gradients (matrix-free, written here to stop on
+non-positive curvature and at inexact-Newton tolerances);
 an Armijo search along the projected path keeps every iterate feasible. Newton
 converges quadratically, so the residual ``|x_ic + x_jc + delta_c|`` reaches
 1e-12 in float64 in a handful of iterations; the loop is a ``lax.while_loop``
 bounded by ``max_iterations``. We chose Newton over the fixed-point iteration of
 Hoehler & Cohen-Addad because the latter solves each bubble separately and needs
 damping to converge when contacts open and close.
+
+In a minimiser (``energy_fn.warm_start``) each step's solve starts from the
+last step's forces, keeps the last slot table while the candidate contacts are
+the same, and stops at a residual ``step_tol`` times the last largest net
+force (never below ``tol``): far from equilibrium a step needs its forces to
+about 1 %, at equilibrium the solve is to the full tolerance.
 
 The energy is ``U = -min Phi = sum_i E_i`` (eq. 9 of the original study). By the
 envelope theorem ``dU/dr = -dPhi/dr`` at the optimal forces, so the energy
@@ -538,7 +545,8 @@ def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (),
     margin: pairs count as candidate contacts while their gap is below
       ``margin`` (R_i + R_j)/2 (walls: ``margin R_i``), so that bulging
       bubbles can touch neighbours their spheres do not reach.
-    max_contacts: slots per bubble (default: all ``n - 1`` partners + walls).
+    max_contacts: slots per bubble of ``solve_fn`` (default: all ``n - 1``
+      partners + walls); a minimiser state sizes its table from the data.
     tol: residual tolerance (1e-12 in float64, 1e-5 in float32).
     max_iterations: bound on Newton iterations; cg_iterations: on CG per step.
     step_tol: in a minimiser's steps (``warm_start``), each solve stops at the
@@ -582,7 +590,9 @@ def morse_witten_neighbor_list(displacement: Callable, box, radii,
 
   Arguments as :func:`morse_witten`; ``box``, ``dr_threshold`` and
   ``neighbor_kwargs`` go to ``jax_md.partition.neighbor_list`` with the cutoff
-  ``(2 + margin) max(R)``.
+  ``(2 + margin) max(R)``. ``max_contacts`` is the slot capacity of
+  ``solve_fn`` (more candidates on a bubble are flagged as ``overflow``); the
+  minimisers' states size their own slot tables from the data and grow them.
   Returns:
     ``(neighbor_fn, energy_fn, solve_fn)`` with ``energy_fn(R, neighbor, ...)``
     (and ``energy_fn.warm_start`` as in :func:`morse_witten`)

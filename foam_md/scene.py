@@ -27,6 +27,7 @@ from foam_md import morse_witten as mw_lib
 from foam_md import structures
 from foam_md.equilibrate import Equilibrator
 from foam_md.errors import FoamInputError
+from foam_md.neighbors import ListKeeper
 from foam_md.space import make_space
 from foam_md.walls import Wall, check_inside, wall_arrays
 
@@ -230,6 +231,8 @@ class Scene:
         return total, state
       energy_fn.warm_start = (init_state, energy_with_state)
     self.energy_fn = energy_fn
+    # lists at new positions keep one structure: evaluations compile once
+    self._lists = ListKeeper(self.neighbor_fn) if self.neighbor_fn is not None else None
     self._build_moving()
 
   def _build_moving(self):
@@ -255,9 +258,11 @@ class Scene:
         total = total + self.external_energy(R, **kwargs)
       return total
 
+    lists = ListKeeper(neighbor_fn) if neighbor_fn is not None else None
+
     def fixed_energy(R):
       R = jnp.asarray(R)
-      moving = contact(R, neighbor_fn.allocate(R) if neighbor_fn else None)
+      moving = contact(R, lists.at(R) if lists else None)
       return float(self.contact_energy(R, self.allocate(R))) - float(moving)
     self._moving = (neighbor_fn, energy_fn, fixed_energy)
 
@@ -265,7 +270,7 @@ class Scene:
     """A neighbour list for positions ``R`` (None when all pairs are used)."""
     if self.neighbor_fn is None:
       return None
-    return self.neighbor_fn.allocate(jnp.asarray(self.positions if R is None else R))
+    return self._lists.at(jnp.asarray(self.positions if R is None else R))
 
   # -- equilibration --------------------------------------------------------
 
@@ -360,7 +365,7 @@ class Scene:
     Morse-Witten :class:`~foam_md.morse_witten.Solution`."""
     R = jnp.asarray(R)
     if neighbor is None and self.neighbor_fn is not None:
-      neighbor = self.neighbor_fn.allocate(R)
+      neighbor = self._lists.at(R)
     if self._evaluate_jit is None:
       self._evaluate_jit = jax.jit(self._evaluate)
     kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}

@@ -77,3 +77,18 @@ def test_two_periodic_durian_scenes_with_cell_lists_in_one_process():
     result = scene.equilibrate(force_tol=1e-8, max_steps=200000)
     assert result.converged
     assert result.energy == pytest.approx(tight.energy, rel=1e-10)
+
+
+def test_runs_and_evaluations_with_neighbour_lists_compile_once():
+  # jax-md puts a new cell-list object (a static pytree field) into every list
+  # it allocates; a jitted chunk handed a fresh list compiled again on every
+  # run (1-2 s each). Lists for new runs are now the last one updated.
+  R, radii, box = structures.to_arrays(structures.random_packing(200, 0.2, 0.1, seed=4))
+  scene = Scene(R, radii, box, Model('durian'))
+  eq = scene.equilibrator(chunk=20)
+  for _ in range(3):
+    eq.run(R, max_steps=20)
+  assert eq._run_chunk._cache_size() == 1
+  for _ in range(2):
+    scene.analyse(R)
+  assert scene._evaluate_jit._cache_size() == 1
