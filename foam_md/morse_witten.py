@@ -62,6 +62,8 @@ PI = np.pi
 # psi'' > 0 requires f < 8 pi R exp(-11/6); stay just below it
 CONVEXITY_LIMIT = 8. * PI * np.exp(-11. / 6.)
 ACCURATE_FORCE = 0.5
+# a minimiser's slot table holds the contacts within 1.25 x the margin
+TABLE_MARGIN = 1.25
 
 
 def green(cos_theta):
@@ -282,6 +284,19 @@ class _Problem:
     f_pad = jnp.concatenate([f, jnp.zeros(1, f.dtype)])[self.slots.contact]
     return e + 0.5 * jnp.einsum('nk,nkl,nl->n', f_pad, self.G, f_pad)
 
+  def self_law(self, y):
+    """``[c]`` forces whose own facet terms alone give ``dPhi/df = -y``
+    (``dpsi(f, R_i) + dpsi(f, R_j) = y``, ``y >= 0``): where a contact opens
+    from zero force, psi'' is infinite (logarithmic) and a Newton step moves
+    it by almost nothing, this law does not."""
+    y = jnp.maximum(y, 0.)
+    sides = jnp.where(self.pair, 2., 1.)
+    f = y
+    for _ in range(6):
+      logs = _log_ratio(f, self.R_i) + jnp.where(self.pair, _log_ratio(f, self.R_j), 0.)
+      f = 4. * PI * y / jnp.maximum(logs - sides * 5. / 6., 1.)
+    return jnp.minimum(f, 0.5 * self.f_cap)
+
   def initial_guess(self):
     # two-bubble single-contact law with half the overlap on each side
     delta = jnp.maximum(self.con.overlap, 0.)
@@ -294,15 +309,17 @@ class _Problem:
 
 def _pcg(matvec, b, inv_diag, tol, atol, maxiter):
   """Jacobi-preconditioned conjugate gradients from ``x = 0`` until
-  ``|r| <= max(tol |b|, atol)`` (2-norms). Stops where a search direction has
+  ``max|r| <= max(tol max|b|, atol)`` (the max-norm, as the Newton residual
+  is measured; a 2-norm over thousands of contacts would ask for several more
+  iterations than the step needs). Stops where a search direction has
   curvature ``p.Ap <= 0`` (the matrix is not positive definite there).
   Returns ``(x, iterations, nonpositive curvature met)``."""
-  stop = jnp.maximum(tol ** 2 * jnp.vdot(b, b), atol ** 2)
+  stop = jnp.maximum(tol * jnp.max(jnp.abs(b)), atol)
   z = inv_diag * b
 
   def cond(state):
     _, r, _, _, _, k, bad = state
-    return (jnp.vdot(r, r) > stop) & (k < maxiter) & ~bad
+    return (jnp.max(jnp.abs(r)) > stop) & (k < maxiter) & ~bad
 
   def body(state):
     x, r, z, p, rz, k, _ = state
@@ -352,6 +369,8 @@ def _solve(problem: _Problem, f0, tol, max_iterations, cg_iterations):
                                 0.1 * tol, cg_iterations)
     bad = curved_down | ~jnp.all(jnp.isfinite(d)) | ~(jnp.vdot(g, d) < 0)
     d = jnp.where(bad, rhs / h_diag, d)
+    # contacts closing from zero force: start them on the single-contact law
+    d = jnp.where(free & (f <= 0), problem.self_law(-g), d)
     slack = 10. * eps * (jnp.abs(phi0) + 1.)
 
     def ls_cond(ls):
@@ -499,7 +518,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     zeros_c = jnp.zeros(c, jnp.int32)
     slots = Slots(table, table < c, jnp.zeros_like(table), zeros_c, zeros_c, jnp.zeros((), bool))
     return {'force': jnp.zeros(c, radii.dtype), 'i': none, 'j': none, 'wall': none,
-            'mask': jnp.zeros(c, bool), 'slots': slots, 'overflow': jnp.zeros((), bool),
+            'table': jnp.zeros(c, bool), 'slots': slots, 'overflow': jnp.zeros((), bool),
             'force_scale': jnp.zeros((), radii.dtype)}
 
   def energy_with_state(R, neighbor, state, **kwargs):
@@ -516,14 +535,22 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     fixed = jax.lax.stop_gradient(con)
     same = (state['i'] == con.i) & (state['j'] == con.j) & (state['wall'] == con.wall)
     k = state['slots'].contact.shape[1]
-    slots = lax.cond(jnp.all(same & (state['mask'] == fixed.mask)),
-                     lambda: state['slots'], lambda: build_slots(fixed, n, k))
+    # the table holds the contacts within a slightly wider margin: it stays
+    # valid (contacts that left it carry zero force) until a candidate
+    # outside it appears, instead of being rebuilt whenever one crosses
+    scale = jnp.where(con.is_wall, radii[con.i], 0.5 * (radii[con.i] + radii[con.j]))
+    near = ((con.i != con.j) | con.is_wall) & (fixed.overlap > -TABLE_MARGIN * margin * scale)
+    table = lax.cond(jnp.all(same) & ~jnp.any(fixed.mask & ~state['table']),
+                     lambda: (state['slots'], state['table']),
+                     lambda: (build_slots(fixed.set(mask=near | fixed.mask), n, k),
+                              near | fixed.mask))
+    slots, in_table = table
     problem = _Problem(con, slots, radii)
     solve_tol = jnp.clip(step_tol * state['force_scale'], tol, max(tol, 1e-3))
     f = jax.lax.stop_gradient(
         solve_problem(problem.stopped(), state['force'], same, solve_tol)[0])
     new = jax.lax.stop_gradient({'force': f, 'i': con.i, 'j': con.j, 'wall': con.wall,
-                                 'mask': fixed.mask, 'slots': slots,
+                                 'table': in_table, 'slots': slots,
                                  'overflow': slots.overflow,
                                  'force_scale': state['force_scale']})
     return -problem.value(f), new
