@@ -104,8 +104,8 @@ def measure(n, label, R, radii, box, fixed, models, relax_s):
       row['valid'] = bool(sol.valid)
       row['newton_from_scratch'] = int(sol.iterations)
       row['max_contact_force'] = float(np.max(np.asarray(sol.force)))
-    # minimiser steps: one compiled chunk of `steps` FIRE steps (twice: the
-    # first call compiles)
+    # minimiser steps: one compiled chunk of `steps` FIRE steps (the first
+    # call compiles; then the best of 3 runs of the same chunk)
     kwargs = {}
     t = time.perf_counter()
     state, _, _ = eq._init(Rj, nbr, eq._new_warm(Rj, nbr), kwargs)
@@ -115,10 +115,12 @@ def measure(n, label, R, radii, box, fixed, models, relax_s):
     out = eq._run_chunk(state, nbr, steps, kwargs)
     jax.block_until_ready(out)
     first = time.perf_counter() - t
-    t = time.perf_counter()
-    out = eq._run_chunk(state, nbr, steps, kwargs)
-    jax.block_until_ready(out)
-    run = time.perf_counter() - t
+    run = float('inf')
+    for _ in range(3 if len(R) <= 10_000 else 1):
+      t = time.perf_counter()
+      out = eq._run_chunk(state, nbr, steps, kwargs)
+      jax.block_until_ready(out)
+      run = min(run, time.perf_counter() - t)
     row['steps'] = int(out[2])
     row['step_s'] = run / max(int(out[2]), 1)
     row['chunk_compile_s'] = max(first - run, 0.)
@@ -322,7 +324,7 @@ def savings(quick):
   slab_R = np.asarray(Scene(slab_R, slab_radii, slab_box, Model('durian')).equilibrate(
       max_steps=300, force_tol=1e-6).position)
   slab_fixed = slab_R[:, 2] % slab_box[2, 2] < 0.75 * slab_box[2, 2]
-  for label, sc in ((f'13-cell durian, 12 of 13 fixed', Scene(cell, 1.0, model=Model('durian'), fixed='outer')),
+  for label, sc in (('13-cell durian, 12 of 13 fixed', Scene(cell, 1.0, model=Model('durian'), fixed='outer')),
                     (f'N={slab_n} durian periodic, 3/4 fixed (a slab)',
                      Scene(slab_R, slab_radii, slab_box, Model('durian'), fixed=slab_fixed))):
     a = step_time(sc)
