@@ -292,23 +292,30 @@ class Scene:
           chunk, neighbor_fn, dt, step)
     return self._equilibrators[key]
 
+  def _prepare(self, positions, method, force_tol, chunk, dt, step):
+    """``(equilibrator, R)`` for a run (``dt`` defaults to ``DEFAULT_DT``)."""
+    if dt is None and method in ('fire', 'overdamped'):
+      dt = DEFAULT_DT[self.model.name]
+    eq = self.equilibrator(method, force_tol, chunk, dt, step)
+    return eq, jnp.asarray(self.positions if positions is None else positions)
+
+  def _left_range(self, R, neighbor, energy_kwargs):
+    """None, or why the Morse-Witten solve at ``R`` is not valid (the
+    minimiser cannot help once the contact equations lost their solution)."""
+    sol = self.evaluate(R, neighbor, **energy_kwargs)[3]
+    return None if sol.valid else 'left the Morse-Witten range: ' + _validity(
+        sol, self.radii, self.model)['validity_reason']
+
   def equilibrate(self, positions=None, method='fire', force_tol=None, max_steps=100_000,
                   chunk=500, dt=None, step=None, on_chunk=None, progress=None, **energy_kwargs):
     """Run the minimiser from ``positions`` (default: the scene's) and return
     its :class:`~foam_md.equilibrate.Result`. ``dt`` defaults to
     ``DEFAULT_DT[model]``; a Morse-Witten run stops (``stop_reason``) at the
     end of a chunk where the contact solve is no longer valid."""
-    if dt is None and method in ('fire', 'overdamped'):
-      dt = DEFAULT_DT[self.model.name]
-    eq = self.equilibrator(method, force_tol, chunk, dt, step)
-    R = jnp.asarray(self.positions if positions is None else positions)
+    eq, R = self._prepare(positions, method, force_tol, chunk, dt, step)
     stop_fn = None
     if self.model.name == 'morse_witten':
-      def stop_fn(R, neighbor):
-        # the minimiser cannot help once the contact equations lost their solution
-        sol = self.evaluate(R, neighbor, **energy_kwargs)[3]
-        return None if sol.valid else 'left the Morse-Witten range: ' + _validity(
-            sol, self.radii, self.model)['validity_reason']
+      stop_fn = lambda R, neighbor: self._left_range(R, neighbor, energy_kwargs)
     if self._moving is None:
       return eq.run(R, max_steps, on_chunk=on_chunk, progress=progress, stop_fn=stop_fn,
                     **energy_kwargs)
@@ -323,16 +330,10 @@ class Scene:
     parameters (e.g. ``r0=[0.5, 0.9]``), all points in one vmapped compiled
     chunk (:meth:`~foam_md.equilibrate.Equilibrator.run_batch`; all pairs
     only). Returns one :class:`~foam_md.equilibrate.Result` per point."""
-    if dt is None and method in ('fire', 'overdamped'):
-      dt = DEFAULT_DT[self.model.name]
-    eq = self.equilibrator(method, force_tol, chunk, dt, step)
-    R = jnp.asarray(self.positions if positions is None else positions)
+    eq, R = self._prepare(positions, method, force_tol, chunk, dt, step)
     stop_fn = None
     if self.model.name == 'morse_witten':
-      def stop_fn(R, **kwargs):
-        sol = self.evaluate(R, None, **kwargs)[3]
-        return None if sol.valid else 'left the Morse-Witten range: ' + _validity(
-            sol, self.radii, self.model)['validity_reason']
+      stop_fn = lambda R, **kwargs: self._left_range(R, None, kwargs)
     if self._moving is not None:
       b = len(np.atleast_1d(next(iter(batched_kwargs.values()))))
       batched_kwargs['fixed_energy'] = np.full(b, self._moving[2](R))

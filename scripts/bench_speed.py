@@ -142,16 +142,18 @@ def worker(n, quick, models):
     measure(13, None, R, radii, None, 'outer', [m for m in models if m != 'jax_md'], 0.)
   for lf in ((0.2, 0.1) if n != 13 else ()):
     R, radii, box = structures.to_arrays(structures.random_packing(n, lf, 0.1, seed=0))
-    cache = Path(os.environ.get('TMPDIR', '/tmp')) / f'foam_md_bench_R_{n}_{lf}.npy'
+    relax_steps = (1000 if quick else 3000) if n <= 10_000 else 1000
+    cache = Path(os.environ.get('TMPDIR', '/tmp')) / f'foam_md_bench_R_{n}_{lf}_{relax_steps}.npy'
     relax_s = 0.
     if cache.exists():
       R = np.load(cache)
     else:
-      # a bounded Durian relaxation, so that the Morse-Witten model has a solution
-      durian = Scene(R, radii, box, Model('durian'))
+      # a bounded Durian relaxation, so that the Morse-Witten model has a
+      # solution; a wide skin, because a jax-md cell-list rebuild costs ~30 us
+      # per bubble here and a random start moves every bubble
+      durian = Scene(R, radii, box, Model('durian'), skin=1.0)
       t = time.perf_counter()
-      res = durian.equilibrate(max_steps=(1000 if quick else 3000) if n <= 10_000 else 200,
-                               chunk=500, force_tol=1e-6)
+      res = durian.equilibrate(max_steps=relax_steps, chunk=500, force_tol=1e-6)
       relax_s = time.perf_counter() - t
       R = np.asarray(res.position)
       np.save(cache, R)
@@ -515,7 +517,7 @@ def main():
   for n in sizes:
     if n >= 100_000:
       # Morse-Witten at 10^5: an fcc crystal (30^3 cells, 108000 bubbles) with
-      # small random displacements (a 200-step Durian relaxation of a random
+      # small random displacements (a 1000-step Durian relaxation of a random
       # packing of 10^5 bubbles leaves overlaps without a Morse-Witten solution)
       for d in _worker_records(['--fcc-worker', '30'] + flags):
         if 'peak_rss_bytes' in d:
