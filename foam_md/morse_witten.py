@@ -489,6 +489,13 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     # envelope theorem: differentiate Phi at the fixed optimal forces
     return -problem.value(jax.lax.stop_gradient(f))
 
+  @jax.jit
+  def most_candidates(R, neighbor):
+    con = geometry(R, neighbor)
+    pair = (con.mask & ~con.is_wall).astype(jnp.int32)
+    count = jnp.zeros(n, jnp.int32).at[con.i].add(con.mask.astype(jnp.int32))
+    return jnp.max(count.at[jnp.where(con.is_wall, 0, con.j)].add(pair))
+
   def init_state(R, neighbor=None, grow=None):
     """Warm-start state before the first solve: no contact is known, no
     slot table built, and the first solve is to the full tolerance.
@@ -502,11 +509,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     c = i.shape[0] + n * normals.shape[0]
     k = max_contacts
     if not isinstance(R, jax.core.Tracer):
-      con = geometry(R, neighbor)
-      pair = (con.mask & ~con.is_wall).astype(jnp.int32)
-      count = jnp.zeros(n, jnp.int32).at[con.i].add(con.mask.astype(jnp.int32))
-      count = count.at[jnp.where(con.is_wall, 0, con.j)].add(pair)
-      k = int(jnp.max(count)) + 4
+      k = int(most_candidates(R, neighbor)) + 4
       if grow is not None:
         old = grow['slots'].contact.shape[1]
         k = max(k, old + max(4, old // 4))
