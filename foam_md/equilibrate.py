@@ -26,10 +26,12 @@ instead of a solve from scratch), and the minimisers here use it. A dict state
 with a ``'force_scale'`` entry gets the largest net force on a free bubble
 stored there after each evaluation, so that the energy can solve the next
 step only as accurately as its forces need (Morse-Witten's ``step_tol``).
-The state is made on the host (``init_state`` may size its arrays from the
-data, as a neighbour list does, but holds nothing else of ``R``); a dict state whose ``'overflow'`` entry turns
-True ran out of capacity: the chunk is redone from the last good state with
-``init_state(R, neighbor, grow=previous state)``, as for a neighbour list.
+The state is made on the host: ``init_state(R, neighbor, grow=None)`` may
+size its arrays from the data (as a neighbour list does; it holds nothing
+else of ``R``) and from an earlier state ``grow``. A dict state whose
+``'overflow'`` entry turns True ran out of capacity: the chunk is redone from
+the last good state with ``init_state(R, neighbor, grow=that state)``, as for
+a neighbour list; a new run starts with ``grow`` = the last run's final state.
 """
 import sys
 from dataclasses import dataclass
@@ -288,8 +290,10 @@ class Equilibrator:
     if chunk <= 0:
       raise FoamInputError(f'chunk must be > 0, got {chunk}')
     self.neighbor_fn, self.chunk, self.force_tol = neighbor_fn, chunk, force_tol
-    # lists for new runs keep the structure of the last one (no recompilation)
+    # lists for new runs keep the structure of the last one (no recompilation),
+    # and energy states at least the capacity the last run grew to
     self._lists = ListKeeper(neighbor_fn) if neighbor_fn is not None else None
+    self._last_warm = None
     use_nbr = neighbor_fn is not None
 
     def energy(R, neighbor=None, **kwargs):
@@ -356,7 +360,8 @@ class Equilibrator:
 
   def _new_warm(self, R, neighbor, grow=None):
     """A fresh energy state at ``R`` (``()`` for an energy without one);
-    ``grow``: the state that overflowed, to be replaced by a larger one."""
+    ``grow``: an earlier state, whose capacity the new one keeps (and
+    exceeds, if it overflowed)."""
     if self.warm_start is None:
       return ()
     nbr = neighbor if self._use_nbr else None
@@ -392,7 +397,8 @@ class Equilibrator:
       if neighbor is None:
         neighbor = self._lists.at(R)
     observe, chunk = self._observe, self.chunk
-    state, (max_force, mean_force), e = self._init(R, neighbor, self._new_warm(R, neighbor), kw)
+    warm = self._new_warm(R, neighbor, self._last_warm)
+    state, (max_force, mean_force), e = self._init(R, neighbor, warm, kw)
     max_force, mean_force, e = float(max_force), float(mean_force), float(e)
     position, F = observe(state)
     steps, retries = 0, 0
@@ -447,6 +453,8 @@ class Equilibrator:
       bar.close()
     if self._lists is not None:
       self._lists.keep(neighbor)
+    if self.warm_start is not None:
+      self._last_warm = state[1]
     table = np.concatenate(records)
     history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
     return Result(position, bool(max_force <= self.force_tol), steps, max_force, e,

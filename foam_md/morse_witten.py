@@ -502,8 +502,9 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
 
     Called on the host, it sizes the slot table from the data, as jax-md
     sizes a neighbour list: the most candidate contacts of a bubble at ``R``
-    plus 4 (all-pairs: at most ``max_contacts``), or, after the state
-    ``grow`` overflowed, more than it had. Under a trace: ``max_contacts``.
+    plus 4 (all-pairs: at most ``max_contacts``), and at least as many as the
+    earlier state ``grow`` had (more, if it overflowed). Under a trace:
+    ``max_contacts``.
     """
     i, j = pairs_fn(neighbor)
     c = i.shape[0] + n * normals.shape[0]
@@ -512,7 +513,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
       k = int(most_candidates(R, neighbor)) + 4
       if grow is not None:
         old = grow['slots'].contact.shape[1]
-        k = max(k, old + max(4, old // 4))
+        k = max(k, old + max(4, old // 4) if bool(grow['overflow']) else old)
       elif bounded_slots:
         k = min(k, max_contacts)
       k = max(k, 1)

@@ -283,7 +283,8 @@ def savings(quick):
 
   def step_time(scene, steps=200, chunk=None, on_chunk=None, **kw):
     eq = scene.equilibrator(chunk=chunk or steps, force_tol=1e-30)
-    eq.run(scene.positions, max_steps=min(steps, chunk or steps), **kw)  # compile
+    for _ in range(2):  # compile the chunk, then the list update of a second run
+      eq.run(scene.positions, max_steps=min(steps, chunk or steps), **kw)
     t = time.perf_counter()
     r = eq.run(scene.positions, max_steps=steps, on_chunk=on_chunk, **kw)
     return (time.perf_counter() - t) / max(r.steps, 1)
@@ -317,7 +318,8 @@ def savings(quick):
   from foam_md.equilibrate import Equilibrator
 
   def eq_step_time(eq, R, steps=200):
-    eq.run(R, max_steps=steps)
+    for _ in range(2):
+      eq.run(R, max_steps=steps)
     t = time.perf_counter()
     r = eq.run(R, max_steps=steps)
     return (time.perf_counter() - t) / max(r.steps, 1)
