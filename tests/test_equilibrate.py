@@ -149,6 +149,10 @@ def test_morse_witten_slot_table_regrows_when_contacts_form():
   assert eq._new_warm(jnp.asarray(R), scene.allocate())['slots'].contact.shape == (13, 4)
   result = scene.equilibrate(chunk=50)
   assert result.converged and result.reallocations >= 2 and result.stop_reason is None
+  # a second run starts with the table the first one grew to: no redo
+  again = scene.equilibrate(chunk=50)
+  assert again.reallocations == 0 and again.steps == result.steps
+  np.testing.assert_allclose(np.asarray(again.position), np.asarray(result.position), atol=1e-13)
   report = scene.analyse(result.position)
   assert report['valid'] and max(sum(c['i'] == b or c.get('j') == b for c in report['contacts'])
                                  for b in range(13)) == 12
