@@ -514,7 +514,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
       if grow is not None:
         old = grow['slots'].contact.shape[1]
         k = max(k, old + max(4, old // 4) if bool(grow['overflow']) else old)
-      elif bounded_slots:
+      if bounded_slots:
         k = min(k, max_contacts)
       k = max(k, 1)
     none = -2 * jnp.ones(c, jnp.int32)

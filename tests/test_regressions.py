@@ -92,3 +92,16 @@ def test_runs_and_evaluations_with_neighbour_lists_compile_once():
   for _ in range(2):
     scene.analyse(R)
   assert scene._evaluate_jit._cache_size() == 1
+
+
+def test_second_morse_witten_run_reuses_the_compiled_chunk():
+  # a new run's energy state keeps the last run's slot capacity; for all
+  # pairs that capacity is bounded by n - 1, and a second run took it past
+  # the bound (a new shape: a recompilation of every chunk)
+  scene = Scene(structures.bubble_pair(2.0).positions, 1.0, model=Model('morse_witten'),
+                externals=[HarmonicCage(r0=0.9)])
+  first = scene.equilibrate()
+  second = scene.equilibrate()
+  eq = scene.equilibrator(dt=0.05)
+  assert eq._run_chunk._cache_size() == 1 and eq._init._cache_size() == 1
+  assert first.steps == second.steps and first.converged
