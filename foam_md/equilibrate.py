@@ -325,7 +325,7 @@ class Equilibrator:
 
     def overflow(state, nbr):
       over = (nbr.did_buffer_overflow != 0) if use_nbr else jnp.zeros((), bool)
-      return over | _warm_overflow(state[1]) if warm_start is not None else over
+      return (over | _warm_overflow(state[1])) if warm_start is not None else over
 
     def run_chunk(state, nbr, budget, kwargs):
       def cond(carry):
@@ -427,7 +427,7 @@ class Equilibrator:
         if self.warm_start is not None:
           # the energy state has the list's size; after its own overflow it grows
           state = (state[0], self._new_warm(position, neighbor,
-                                            new_state[1] if warm_over else None))
+                                            new_state[1] if warm_over else state[1]))
         reallocations += 1
         continue
       retries = 0
@@ -438,10 +438,7 @@ class Equilibrator:
       max_force = float(maxf)
       position, F = observe(state)
       e = float(e)
-      rows = np.column_stack([np.arange(steps - k + 1, steps + 1), np.asarray(hist[:k]),
-                              np.full(k, np.nan)])
-      rows[-1, 3] = e
-      records.append(rows)
+      records.append(_history_rows(steps - k, k, np.asarray(hist), e))
       if on_chunk is not None:
         on_chunk(steps, position, F, e)
       if stop_fn is not None:
@@ -455,10 +452,8 @@ class Equilibrator:
       self._lists.keep(neighbor)
     if self.warm_start is not None:
       self._last_warm = state[1]
-    table = np.concatenate(records)
-    history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
     return Result(position, bool(max_force <= self.force_tol), steps, max_force, e,
-                  history, neighbor, reallocations, stop_reason)
+                  _history(records), neighbor, reallocations, stop_reason)
 
 
   def run_batch(self, R, max_steps: int = 100_000, stop_fn: Optional[Callable] = None,
@@ -518,10 +513,7 @@ class Equilibrator:
       state, k, maxf, e = new_state, np.asarray(k), np.asarray(new_maxf), np.asarray(new_e)
       hist = np.asarray(hist)
       for m in np.flatnonzero(k):
-        rows = np.column_stack([np.arange(steps[m] + 1, steps[m] + k[m] + 1), hist[m, :k[m]],
-                                np.full(k[m], np.nan)])
-        rows[-1, 3] = e[m]
-        records[m].append(rows)
+        records[m].append(_history_rows(steps[m], k[m], hist[m], e[m]))
         if not np.isfinite(maxf[m]):
           reasons[m] = 'the forces are not finite'
         elif stop_fn is not None:
@@ -530,12 +522,24 @@ class Equilibrator:
       steps += k
     results = []
     for m in range(b):
-      table = np.concatenate(records[m])
-      history = History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
       results.append(Result(self._observe(member(state, m))[0], bool(maxf[m] <= self.force_tol),
-                            int(steps[m]), float(maxf[m]), float(e[m]), history, None,
-                            int(reallocations[m]), reasons[m]))
+                            int(steps[m]), float(maxf[m]), float(e[m]), _history(records[m]),
+                            None, int(reallocations[m]), reasons[m]))
     return results
+
+
+def _history_rows(start, k, hist, energy):
+  """``[k, 4]`` history rows (step, max force, mean force, energy) of a
+  chunk of ``k`` steps after step ``start``: ``hist`` ``[chunk, 2]``, the
+  energy only at its last step."""
+  rows = np.column_stack([np.arange(start + 1, start + k + 1), hist[:k], np.full(k, np.nan)])
+  rows[-1, 3] = energy
+  return rows
+
+
+def _history(records):
+  table = np.concatenate(records)
+  return History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
 
 
 def _warm_overflow(warm):

@@ -237,16 +237,15 @@ class _Problem:
     other = jnp.where(self.pair, per_slot[jnp.where(self.pair, self.con.j, 0), s.slot_j], 0.)
     return own, other
 
-  def displacements(self, f):
-    """Facet displacements ``(x_i, x_j)`` ``[c]`` for forces ``f``."""
-    own, other = self._gather(self.coupling(f))
+  def _facets(self, f, own, other):
+    # facet displacements from the coupling sums of both sides of each contact
     x_i = -dpsi(f, self.R_i) - own
     x_j = jnp.where(self.pair, -dpsi(f, self.R_j) - other, 0.)
     return x_i, x_j
 
-  def grad(self, f):
-    x_i, x_j = self.displacements(f)
-    return jnp.where(self.con.mask, -(x_i + x_j + self.con.overlap), 0.)
+  def displacements(self, f):
+    """Facet displacements ``(x_i, x_j)`` ``[c]`` for forces ``f``."""
+    return self._facets(f, *self._gather(self.coupling(f)))
 
   def diag(self, f):
     return d2psi(f, self.R_i) + jnp.where(self.pair, d2psi(f, self.R_j), 0.)
@@ -269,8 +268,7 @@ class _Problem:
     psi_j = jnp.where(self.pair, psi(f, self.R_j), 0.)
     # 1/2 f.G.f = 1/2 sum_c f_c (own_c + other_c): each slot of a contact once
     per_contact = psi(f, self.R_i) + psi_j - f * self.con.overlap + 0.5 * f * (own + other)
-    x_i = -dpsi(f, self.R_i) - own
-    x_j = jnp.where(self.pair, -dpsi(f, self.R_j) - other, 0.)
+    x_i, x_j = self._facets(f, own, other)
     mask = self.con.mask
     return (jnp.sum(jnp.where(mask, per_contact, 0.)),
             jnp.where(mask, -(x_i + x_j + self.con.overlap), 0.))
@@ -506,7 +504,7 @@ def _make(displacement, radii, walls, margin, max_contacts, tol, max_iterations,
     earlier state ``grow`` had (more, if it overflowed). Under a trace:
     ``max_contacts``.
     """
-    i, j = pairs_fn(neighbor)
+    i, _ = pairs_fn(neighbor)
     c = i.shape[0] + n * normals.shape[0]
     k = max_contacts
     if not isinstance(R, jax.core.Tracer):

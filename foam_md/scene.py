@@ -316,13 +316,11 @@ class Scene:
     stop_fn = None
     if self.model.name == 'morse_witten':
       stop_fn = lambda R, neighbor: self._left_range(R, neighbor, energy_kwargs)
-    if self._moving is None:
-      return eq.run(R, max_steps, on_chunk=on_chunk, progress=progress, stop_fn=stop_fn,
-                    **energy_kwargs)
+    fixed = {} if self._moving is None else {'fixed_energy': self._moving[2](R)}
     result = eq.run(R, max_steps, on_chunk=on_chunk, progress=progress, stop_fn=stop_fn,
-                    fixed_energy=self._moving[2](R), **energy_kwargs)
-    # its list lacks the fixed pairs: the analysis allocates a full one
-    return dataclasses.replace(result, neighbor=None)
+                    **fixed, **energy_kwargs)
+    # a list without the fixed pairs is no use to the analysis: it allocates a full one
+    return result if self._moving is None else dataclasses.replace(result, neighbor=None)
 
   def equilibrate_batch(self, positions=None, method='fire', force_tol=None,
                         max_steps=100_000, chunk=500, dt=None, step=None, **batched_kwargs):

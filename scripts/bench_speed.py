@@ -281,13 +281,16 @@ def savings(quick):
   cell = structures.fcc_cluster(0.2).positions.copy()
   cell[0] += [0.08, 0.05, -0.03]
 
-  def step_time(scene, steps=200, chunk=None, on_chunk=None, **kw):
-    eq = scene.equilibrator(chunk=chunk or steps, force_tol=1e-30)
+  def eq_step_time(eq, R, steps=200, warm_steps=None, on_chunk=None, **kw):
     for _ in range(2):  # compile the chunk, then the list update of a second run
-      eq.run(scene.positions, max_steps=min(steps, chunk or steps), **kw)
+      eq.run(R, max_steps=warm_steps or steps, **kw)
     t = time.perf_counter()
-    r = eq.run(scene.positions, max_steps=steps, on_chunk=on_chunk, **kw)
+    r = eq.run(R, max_steps=steps, on_chunk=on_chunk, **kw)
     return (time.perf_counter() - t) / max(r.steps, 1)
+
+  def step_time(scene, steps=200, chunk=None, on_chunk=None, **kw):
+    return eq_step_time(scene.equilibrator(chunk=chunk or steps, force_tol=1e-30),
+                        scene.positions, steps, min(steps, chunk or steps), on_chunk, **kw)
 
   for model in ('durian', 'morse_witten'):
     m = Model(model)
@@ -317,12 +320,6 @@ def savings(quick):
   # (smap.bond over the other pairs; a masked neighbour list) vs the full energy
   from foam_md.equilibrate import Equilibrator
 
-  def eq_step_time(eq, R, steps=200):
-    for _ in range(2):
-      eq.run(R, max_steps=steps)
-    t = time.perf_counter()
-    r = eq.run(R, max_steps=steps)
-    return (time.perf_counter() - t) / max(r.steps, 1)
   slab_n = 1000 if not quick else 300
   slab_R, slab_radii, slab_box = structures.to_arrays(structures.random_packing(slab_n, 0.2, 0.1, seed=2))
   slab_R = np.asarray(Scene(slab_R, slab_radii, slab_box, Model('durian')).equilibrate(
