@@ -1,7 +1,7 @@
 """ASE calculator for foam_md energies, so ASE's optimisers and tools work.
 
     atoms = structures.fcc_cluster(0.2)
-    atoms.calc = FoamCalculator(Model('morse_witten'))
+    atoms.calc = FoamCalculator(MorseWitten())
     BFGS(atoms).run(fmax=1e-8)
 
 Radii come from the per-atom array ``radius`` (1 where absent), the box from
@@ -14,14 +14,15 @@ import numpy as np
 from ase.calculators.calculator import Calculator, all_changes
 
 from foam_md import structures
-from foam_md.scene import Model, Scene
+from foam_md.models import Durian
+from foam_md.scene import Scene
 
 
 class FoamCalculator(Calculator):
-  """Energy and forces of a foam_md :class:`~foam_md.scene.Model`.
+  """Energy and forces of a foam_md model (:mod:`foam_md.models`).
 
   Args:
-    model: the interaction (default Durian).
+    model: the interaction (default :class:`~foam_md.models.Durian`).
     externals: cages, fields and walls as for :class:`~foam_md.scene.Scene`.
     neighbor_list: ``'auto'``, True or False.
 
@@ -30,9 +31,9 @@ class FoamCalculator(Calculator):
   """
   implemented_properties = ['energy', 'free_energy', 'forces']
 
-  def __init__(self, model: Model = None, externals=(), neighbor_list='auto', **kwargs):
+  def __init__(self, model=None, externals=(), neighbor_list='auto', **kwargs):
     super().__init__(**kwargs)
-    self.model, self.externals, self.neighbor_list = model or Model(), tuple(externals), neighbor_list
+    self.model, self.externals, self.neighbor_list = model or Durian(), tuple(externals), neighbor_list
     self._scene, self._key = None, None
 
   def _scene_for(self, atoms):
@@ -47,8 +48,8 @@ class FoamCalculator(Calculator):
   def calculate(self, atoms=None, properties=('energy',), system_changes=all_changes):
     super().calculate(atoms, properties, system_changes)
     scene, positions = self._scene_for(self.atoms)
-    e_contacts, e_external, forces, detail = scene.evaluate(positions)
+    e_contacts, e_external, forces, report = scene.evaluate(positions)
     energy = float(e_contacts + e_external)
     self.results = {'energy': energy, 'free_energy': energy,
                     'forces': np.asarray(forces, dtype=float),
-                    'valid': bool(getattr(detail, 'valid', True))}
+                    'valid': bool(report.validity(scene.radii)[0])}

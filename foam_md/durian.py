@@ -17,9 +17,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 import jax.numpy as jnp
-from jax_md import partition, smap, space as jmd_space
+from jax_md import dataclasses, partition, smap, space as jmd_space
 
-from foam_md.errors import FoamInputError
+from foam_md import contacts as contacts_lib
 from foam_md.walls import Wall, wall_arrays, wall_distances
 
 
@@ -34,13 +34,28 @@ def contact_force(overlap, k=0.5, alpha=2.0):
   return k * jnp.maximum(overlap, 0.) ** (alpha - 1.)
 
 
-def _check(radii, k, alpha):
-  if not k > 0:
-    raise FoamInputError(f'Durian spring constant k must be > 0, got {k}')
-  if not alpha > 1:
-    raise FoamInputError(f'Durian exponent alpha must be > 1, got {alpha}')
-  if jnp.any(jnp.asarray(radii) <= 0):
-    raise FoamInputError('bubble radii must be positive')
+@dataclasses.dataclass
+class ContactForces:
+  """The Durian contacts of a configuration: candidates ``[c]`` and their
+  forces ``k delta^(alpha - 1)`` (0 where open). Every state is valid."""
+  contacts: contacts_lib.Contacts
+  force: jnp.ndarray
+
+  def contact_fields(self, c: int) -> dict:
+    return {}
+
+  def extra(self) -> dict:
+    return {}
+
+  def validity(self, radii) -> tuple:
+    return True, None, []
+
+
+def contact_forces(displacement: Callable, R, radii, i, j, walls: Sequence[Wall] = (),
+                   k: float = 0.5, alpha: float = 2.0, **kwargs) -> ContactForces:
+  """The :class:`ContactForces` of the pairs ``(i, j)`` and the walls at ``R``."""
+  con = contacts_lib.all_contacts(displacement, R, radii, i, j, *wall_arrays(walls), **kwargs)
+  return ContactForces(con, jnp.where(con.mask, contact_force(con.overlap, k, alpha), 0.))
 
 
 def _wall_energy(radii, walls, k, alpha):
@@ -61,7 +76,7 @@ def _moving_pairs(fixed):
   return np.stack([i[keep], j[keep]], axis=1)
 
 
-def _mask_fixed_pairs(fixed):
+def mask_fixed_pairs(fixed):
   """jax-md ``custom_mask_function`` dropping pairs of two fixed bubbles
   from a dense neighbour list ``[n, m]`` (padding index ``n``)."""
   n = len(fixed)
@@ -90,7 +105,6 @@ def durian(displacement: Callable, radii, k: float = 0.5, alpha: float = 2.0,
     ``energy_fn(R, **kwargs)`` with ``R`` ``[n, 3]``; kwargs reach the
     displacement function (e.g. ``box``).
   """
-  _check(radii, k, alpha)
   radii = jnp.asarray(radii, dtype=float)
   metric = jmd_space.canonicalize_displacement_or_metric(displacement)
   if fixed is not None and np.any(fixed):
@@ -129,11 +143,10 @@ def durian_neighbor_list(displacement: Callable, box, radii, k: float = 0.5,
   Returns:
     ``(neighbor_fn, energy_fn)`` with ``energy_fn(R, neighbor, **kwargs)``.
   """
-  _check(radii, k, alpha)
   radii = jnp.asarray(radii, dtype=float)
   neighbor_kwargs.setdefault('format', partition.OrderedSparse)
   if fixed is not None and np.any(fixed):
-    neighbor_kwargs['custom_mask_function'] = _mask_fixed_pairs(np.asarray(fixed, bool))
+    neighbor_kwargs['custom_mask_function'] = mask_fixed_pairs(np.asarray(fixed, bool))
   # a Python float: jax-md keeps the cutoff as the list's static cell_size,
   # and an array there breaks the comparison of two lists' pytree structure
   # (a second scene's jitted minimiser then fails to trace)

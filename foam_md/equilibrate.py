@@ -1,68 +1,49 @@
-"""Equilibration: move the free bubbles until the net forces vanish.
+"""The run loop: a compiled chunk of minimiser steps and a host generator.
 
-Three methods, each a jax-md style ``(init_fn, apply_fn)`` pair:
+:class:`Equilibrator` compiles one chunk program for an
+:class:`~foam_md.interaction.Interaction`: up to ``chunk`` steps of a
+minimiser (:mod:`foam_md.minimize`) in a ``lax.while_loop`` that stops early
+on convergence (largest net force on a free bubble below ``force_tol``) or
+on an overflow. :meth:`Equilibrator.irun` runs chunks from the host and
+yields a :class:`Report` after each, as ASE's ``Dynamics.irun`` does;
+:meth:`Equilibrator.run` drives it with observers attached at their own
+intervals (a trajectory writer, a progress bar, a stop condition) and returns
+a :class:`Result`. Frames for a trajectory are recorded inside the chunk every
+``record_every`` steps, so the trajectory cadence does not set the chunk
+length.
 
-- ``fire`` (default): jax-md's FIRE (``jax_md.minimize.fire_descent``).
-- ``descent``: the original study's steepest descent. All bubbles move at once
-  (simultaneous update: sequential updates rippled through symmetric
-  structures) by ``step * F_i``, the displacement capped at ``0.1 R_i``.
-- ``overdamped``: overdamped dynamics ``dr/dt = F / gamma`` at zero temperature,
-  jax-md's ``simulate.brownian`` with ``kT = 0``.
-
-The run is converged when the largest net force on a free bubble is below
-``force_tol``. Steps run in jitted chunks (``lax.while_loop``) that stop early
-on convergence; between chunks the host records the history, evaluates the
-energy (only there, to save work), calls ``on_chunk`` (e.g. to write a
-trajectory frame) and advances a progress bar. With a neighbour list the list
-is updated every step; when its buffer overflows, the chunk is redone from the
-last good state with a re-allocated list, so an overflow is never silent.
-
-An energy function may carry ``energy_fn.warm_start = (init_state(R,
-neighbor), energy(R, neighbor, state, **kwargs) -> (energy, state))``: the
-same energy with a state handed from each evaluation to the next. The
-Morse-Witten energies have it (the state is the contact forces, so each step's
-contact solve starts from the last step's forces: a few Newton iterations
-instead of a solve from scratch), and the minimisers here use it. A dict state
-with a ``'force_scale'`` entry gets the largest net force on a free bubble
-stored there after each evaluation, so that the energy can solve the next
-step only as accurately as its forces need (Morse-Witten's ``step_tol``).
-The state is made on the host: ``init_state(R, neighbor, grow=None)`` may
-size its arrays from the data (as a neighbour list does; it holds nothing
-else of ``R``) and from an earlier state ``grow``. A dict state whose
-``'overflow'`` entry turns True ran out of capacity: the chunk is redone from
-the last good state with ``init_state(R, neighbor, grow=that state)``, as for
-a neighbour list; a new run starts with ``grow`` = the last run's final state.
+Overflow, one policy for single and batched runs: when the neighbour list's
+buffer or the energy state's capacity (the Morse-Witten slot table) runs out
+during a chunk, the chunk is redone from its start with a re-allocated list
+and a state grown by :func:`~foam_md.interaction.next_capacity`; an overflow is
+never silent. A new run starts with at least the capacity the last run grew
+to, and with the last list updated to its positions (no recompilation).
 """
 import sys
-from dataclasses import dataclass
-from typing import Callable, Optional
+from dataclasses import dataclass, field
+from typing import Callable, Iterator, Optional, Sequence
 
 import numpy as np
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jax_md import dataclasses, minimize, simulate
 
+from foam_md import precision
 from foam_md.errors import FoamInputError
+from foam_md.interaction import Interaction, next_capacity, stack
+from foam_md.minimize import force_function, minimizer
 from foam_md.neighbors import ListKeeper
 
-METHODS = ('fire', 'descent', 'overdamped')
-
-
-@dataclasses.dataclass
-class DescentState:
-  """State of the descent and overdamped methods: positions ``[n, 3]`` and the
-  masked net forces ``[n, 3]`` at them."""
-  position: jnp.ndarray
-  force: jnp.ndarray
+# redoing a chunk more often than this means the structure is exploding
+MAX_REGROWTHS = 10
 
 
 @dataclass(frozen=True)
 class History:
-  """Per-step record (numpy arrays of equal length ``[steps]``).
+  """Per-step record (numpy arrays of equal length ``[steps + 1]``, from step 0).
 
   ``max_force`` and ``mean_force`` are the largest and mean net force on a free
-  bubble after the step; ``energy`` is NaN except at the logged steps."""
+  bubble after the step; ``energy`` is NaN except at the end of each chunk."""
   step: np.ndarray
   max_force: np.ndarray
   mean_force: np.ndarray
@@ -70,12 +51,42 @@ class History:
 
 
 @dataclass(frozen=True)
+class Frame:
+  """One recorded state: ``step``, ``position`` and net ``force`` ``[n, 3]``, ``energy``."""
+  step: int
+  position: np.ndarray
+  force: np.ndarray
+  energy: float
+
+
+@dataclass(frozen=True)
+class Report:
+  """What :meth:`Equilibrator.irun` yields after each chunk (and at step 0).
+
+  ``steps`` taken so far, ``k`` in this chunk; ``position``/``force`` ``[n,
+  3]`` (device arrays) and ``energy``, ``max_force``, ``mean_force`` now;
+  ``history`` ``[k, 4]`` rows (step, max force, mean force, energy);
+  ``frames`` recorded in the chunk (and its last state); ``neighbor`` the
+  current list; ``reallocations`` so far."""
+  steps: int
+  k: int
+  position: jnp.ndarray
+  force: jnp.ndarray
+  energy: float
+  max_force: float
+  mean_force: float
+  history: np.ndarray
+  frames: list
+  neighbor: object
+  reallocations: int
+
+
+@dataclass(frozen=True)
 class Result:
-  """Outcome of :func:`equilibrate`. ``position`` ``[n, 3]``; ``steps`` taken;
-  ``max_force`` at the end; ``energy`` at the end; ``neighbor`` the final
-  neighbour list (or None); ``reallocations`` of the neighbour list or of
-  the energy state (the Morse-Witten slot table); ``stop_reason`` why a run
-  stopped before converging or using its budget (None otherwise)."""
+  """Outcome of a run. ``position`` ``[n, 3]``; ``steps`` taken; ``max_force``
+  and ``energy`` at the end; ``neighbor`` the final neighbour list (or None);
+  ``reallocations`` of the neighbour list or of the energy state;
+  ``stop_reason`` why a run stopped before converging or using its budget."""
   position: jnp.ndarray
   converged: bool
   steps: int
@@ -87,236 +98,91 @@ class Result:
   stop_reason: Optional[str] = None
 
 
-def masked_force_fn(energy_fn: Callable, free) -> Callable:
-  """``force_fn(R, **kwargs) = -grad energy`` with fixed bubbles' rows zeroed."""
-  free = jnp.asarray(free)[:, None]
-  grad = jax.grad(energy_fn)
-
-  def force_fn(R, **kwargs):
-    return jnp.where(free, -grad(R, **kwargs), 0.)
-  return force_fn
-
-
-def descent(force_fn: Callable, shift_fn: Callable, radii, step: float = 0.1,
-            max_move: float = 0.1):
-  """The original study's simultaneous steepest descent: each bubble moves by
-  ``step F_i``, at most ``max_move R_i`` (the study's cap is 0.1 R).
-
-  ``force_fn(R, warm, **kwargs) -> (F, warm)`` threads an energy state (``()``
-  for energies without one); states are ``(DescentState, warm)``."""
-  cap = max_move * jnp.asarray(radii)[:, None]
-
-  def init_fn(R, warm, **kwargs):
-    F, warm = force_fn(R, warm, **kwargs)
-    return DescentState(R, F), warm
-
-  def apply_fn(states, **kwargs):
-    state, warm = states
-    F = state.force
-    norm = jnp.linalg.norm(F, axis=1, keepdims=True)
-    move = step * F * jnp.minimum(1., cap / jnp.maximum(step * norm, 1e-300))
-    R = shift_fn(state.position, move)
-    F, warm = force_fn(R, warm, **kwargs)
-    return DescentState(R, F), warm
-  return init_fn, apply_fn
+@dataclass(frozen=True)
+class Observer:
+  """``fn(report) -> None or a stop reason``, called at step 0, at the
+  first chunk end at or after each multiple of ``interval`` steps, and at
+  the end of the run."""
+  fn: Callable
+  interval: int = 1
 
 
-def overdamped(force_fn: Callable, shift_fn: Callable, dt: float = 0.1,
-               gamma: float = 1.0):
-  """Zero-temperature overdamped dynamics via ``jax_md.simulate.brownian``
-  (one force evaluation per step: brownian is handed the force already known
-  at its position). ``force_fn`` and the energy state as in :func:`descent`;
-  states are ``((DescentState, brownian state), warm)``."""
-  init, apply = simulate.brownian(lambda R, _known_force=None, **kwargs: _known_force,
-                                  shift_fn, dt, kT=0., gamma=gamma)
-  key = jax.random.PRNGKey(0)
-
-  def init_fn(R, warm, **kwargs):
-    s = init(key, R)
-    F, warm = force_fn(s.position, warm, **kwargs)
-    return (DescentState(s.position, F), s), warm
-
-  def apply_fn(states, **kwargs):
-    (known, s), warm = states
-    s = apply(s, _known_force=known.force, **kwargs)
-    F, warm = force_fn(s.position, warm, **kwargs)
-    return (DescentState(s.position, F), s), warm
-  return init_fn, apply_fn
+@dataclass
+class _Run:
+  """Host bookkeeping of one run (single, or one member of a batch)."""
+  rows: list = field(default_factory=list)
+  steps: int = 0
+  max_force: float = np.inf
+  energy: float = np.nan
+  reason: Optional[str] = None
 
 
-def _stateful(method, force_fn, shift_fn, radii, dt, step):
-  """``(init_fn(R, warm), apply_fn, observe)`` of the descent or overdamped
-  method for ``force_fn(R, warm, **kwargs) -> (F, warm)``."""
-  if method == 'descent':
-    init_fn, apply_fn = descent(force_fn, shift_fn, radii, step=step or 0.1)
-    return init_fn, apply_fn, lambda s: (s[0].position, s[0].force)
-  if method == 'overdamped':
-    init_fn, apply_fn = overdamped(force_fn, shift_fn, dt=dt or 0.1)
-    return init_fn, apply_fn, lambda s: (s[0][0].position, s[0][0].force)
-  raise FoamInputError(f"unknown equilibration method {method!r}; use one of {', '.join(METHODS)}")
-
-
-def minimizer(method: str, force_fn: Callable, shift_fn: Callable, radii,
-              dt: Optional[float] = None, step: Optional[float] = None):
-  """``(init_fn, apply_fn, observe)`` for a method name and a plain
-  ``force_fn(R, **kwargs)``; ``observe(state)`` returns ``(position, force)``."""
-  if method == 'fire':
-    init_fn, apply_fn = minimize.fire_descent(force_fn, shift_fn,
-                                              dt_start=dt or 0.1, dt_max=4 * (dt or 0.1))
-    return init_fn, apply_fn, lambda s: (s.position, s.force)
-  init_fn, apply_fn, observe = _stateful(
-      method, lambda R, warm, **kwargs: (force_fn(R, **kwargs), warm), shift_fn, radii, dt, step)
-  return lambda R, **kwargs: init_fn(R, (), **kwargs), apply_fn, observe
-
-
-def _fire_with_state(force_fn, shift_fn, dt_start=0.1, dt_max=0.4, n_min=5, f_inc=1.1,
-                     f_dec=0.5, alpha_start=0.1, f_alpha=0.99):
-  """jax-md's FIRE (``minimize.fire_descent``: the same velocity-Verlet step
-  and FIRE update, operation by operation) for ``force_fn(R, state, **kwargs)
-  -> (F, state)``. States are ``(FireDescentState, energy state)``."""
-  from jax_md import util
-  dt_start, dt_max, n_min, f_inc, f_dec, alpha_start, f_alpha = util.static_cast(
-      dt_start, dt_max, n_min, f_inc, f_dec, alpha_start, f_alpha)
-
-  def init_fn(R, warm, **kwargs):
-    F, warm = force_fn(R, warm, **kwargs)
-    mass = 1.0
-    return minimize.FireDescentState(R, jnp.zeros_like(R), F, mass, dt_start, alpha_start,
-                                     jnp.zeros((), jnp.int32)), warm
-
-  def apply_fn(states, **kwargs):
-    state, warm = states
-    R, P, F, M, dt, alpha, n_pos = dataclasses.unpack(state)
-    # simulate.velocity_verlet
-    dt_vv = util.f32(dt)
-    dt_2 = util.f32(dt_vv / 2)
-    P = P + dt_2 * F
-    R = shift_fn(R, dt_vv * P / M, **kwargs)
-    F, warm = force_fn(R, warm, **kwargs)
-    P = P + dt_2 * F
-    # minimize.fire_descent
-    F_norm = jnp.sqrt(jnp.sum(F ** 2) + 1e-6)
-    P_norm = jnp.sqrt(jnp.sum(P ** 2))
-    F_dot_P = jnp.sum(F * P)
-    P = P + alpha * (F * P_norm / F_norm - P)
-    n_pos = jnp.where(F_dot_P >= 0, n_pos + 1, 0)
-    dt_choice = jnp.array([dt * f_inc, dt_max])
-    dt = jnp.where(F_dot_P > 0, jnp.where(n_pos > n_min, jnp.min(dt_choice), dt), dt)
-    dt = jnp.where(F_dot_P < 0, dt * f_dec, dt)
-    alpha = jnp.where(F_dot_P > 0, jnp.where(n_pos > n_min, alpha * f_alpha, alpha), alpha)
-    alpha = jnp.where(F_dot_P < 0, alpha_start, alpha)
-    P = (F_dot_P >= 0) * P
-    return minimize.FireDescentState(R, P, F, M, dt, alpha, n_pos), warm
-  return init_fn, apply_fn
-
-
-def _warm_start_minimizer(method, warm_start, free, shift_fn, radii, dt, step, use_nbr):
-  """The minimiser of ``method`` for an energy that carries a state from one
-  evaluation to the next (``energy_fn.warm_start``, e.g. the Morse-Witten
-  contact forces, so that each contact solve starts from the last one): the
-  same steps as :func:`minimizer`, with the state threaded through. Returns
-  ``(init_fn(R, warm), apply_fn, observe, energy_of)`` on states
-  ``(minimiser state, energy state)``."""
-  _, energy_state = warm_start
-  free = jnp.asarray(free)[:, None]
-
-  def energy_s(R, neighbor, warm, **kwargs):
-    return energy_state(R, neighbor if use_nbr else None, warm, **kwargs)
-
-  def force_fn(R, warm, neighbor=None, **kwargs):
-    grad, warm = jax.grad(lambda R: energy_s(R, neighbor, warm, **kwargs), has_aux=True)(R)
-    F = jnp.where(free, -grad, 0.)
-    if isinstance(warm, dict) and 'force_scale' in warm:
-      warm = {**warm, 'force_scale': jnp.max(jnp.linalg.norm(F, axis=1))}
-    return F, warm
-
-  if method == 'fire':
-    m_init, m_apply = _fire_with_state(force_fn, shift_fn, dt_start=dt or 0.1,
-                                       dt_max=4 * (dt or 0.1))
-    observe = lambda states: (states[0].position, states[0].force)
-  else:
-    m_init, m_apply, observe = _stateful(method, force_fn, shift_fn, radii, dt, step)
-
-  def init_fn(R, warm, neighbor=None, **kwargs):
-    return m_init(R, warm, neighbor=neighbor, **kwargs)
-
-  def apply_fn(states, neighbor=None, **kwargs):
-    return m_apply(states, neighbor=neighbor, **kwargs)
-
-  def energy_of(states, neighbor, **kwargs):
-    return energy_s(observe(states)[0], neighbor, states[1], **kwargs)[0]
-  return init_fn, apply_fn, observe, energy_of
-
-
-def _progress(total, enabled):
-  if enabled is None:
-    enabled = sys.stderr.isatty()
-  if not enabled:
-    return None
+def progress_bar(total: int) -> Observer:
+  """A tqdm bar as an observer (drawn only where stderr is a terminal)."""
   from tqdm import tqdm
-  return tqdm(total=total, unit='step', leave=False)
+  bar = tqdm(total=total, unit='step', leave=False, disable=not sys.stderr.isatty())
+
+  def update(report):
+    bar.update(report.k)
+    bar.set_postfix(max_force=f'{report.max_force:.2e}')
+    if report.steps >= total:
+      bar.close()
+  return Observer(update)
+
+
+def _as_observer(o) -> Observer:
+  return o if isinstance(o, Observer) else Observer(o)
+
+
+def _max_capacity(a, b):
+  if isinstance(a, tuple):
+    return tuple(_max_capacity(x, y) for x, y in zip(a, b))
+  return None if a is None else max(a, b)
 
 
 class Equilibrator:
-  """Compiled minimiser for one energy, reusable across runs and parameters.
+  """Compiled minimiser for one interaction, reusable across runs and parameters.
 
   Args:
-    energy_fn: ``energy_fn(R, **kwargs)``, or ``energy_fn(R, neighbor,
-      **kwargs)`` when ``neighbor_fn`` is given.
+    interaction: the energy (:class:`~foam_md.interaction.Interaction`).
     shift_fn: jax-md shift function.
     radii: ``[n]`` bubble radii.
     free: ``[n]`` bool, False for fixed bubbles (default all free).
     method: ``'fire'``, ``'descent'`` or ``'overdamped'``.
     force_tol: convergence threshold on the largest net force on a free
-      bubble (default 1e-10 in float64, 1e-5 in float32).
-    chunk: steps per jitted chunk (and between ``on_chunk`` calls).
+      bubble (default ``precision.force_tol``).
+    chunk: steps per compiled chunk.
     neighbor_fn: jax-md neighbour list function, or None for all pairs.
     dt: FIRE initial step / overdamped time step; step: descent step factor.
+    record_every: record a frame every this many steps (None: none inside
+      a chunk; every report still carries the chunk's last state).
 
   Keyword arguments of :meth:`run` beyond its own are traced energy
   parameters (e.g. a cage's ``r0``): changing their values does not
   recompile, so a parameter sweep compiles once.
   """
 
-  def __init__(self, energy_fn: Callable, shift_fn: Callable, radii, free=None,
-               method: str = 'fire', force_tol: Optional[float] = None,
-               chunk: int = 500, neighbor_fn=None, dt: Optional[float] = None,
-               step: Optional[float] = None):
+  def __init__(self, interaction: Interaction, shift_fn: Callable, radii, free=None,
+               method: str = 'fire', force_tol: Optional[float] = None, chunk: int = 500,
+               neighbor_fn=None, dt: Optional[float] = None, step: Optional[float] = None,
+               record_every: Optional[int] = None):
     radii = jnp.asarray(radii)
     n = radii.shape[0]
     free = jnp.ones(n, bool) if free is None else jnp.asarray(free, bool)
-    if force_tol is None:
-      force_tol = 1e-10 if radii.dtype == jnp.float64 else 1e-5
     if chunk <= 0:
       raise FoamInputError(f'chunk must be > 0, got {chunk}')
-    self.neighbor_fn, self.chunk, self.force_tol = neighbor_fn, chunk, force_tol
-    # lists for new runs keep the structure of the last one (no recompilation),
-    # and energy states at least the capacity the last run grew to
+    if record_every is not None and record_every <= 0:
+      raise FoamInputError(f'record_every must be > 0, got {record_every}')
+    self.interaction, self.neighbor_fn, self.chunk = interaction, neighbor_fn, chunk
+    self.force_tol = precision.force_tol(radii.dtype) if force_tol is None else force_tol
+    self.record_every = record_every
     self._lists = ListKeeper(neighbor_fn) if neighbor_fn is not None else None
-    self._last_warm = None
+    self._capacity = None  # the largest the energy state grew to in earlier runs
     use_nbr = neighbor_fn is not None
-
-    def energy(R, neighbor=None, **kwargs):
-      return energy_fn(R, neighbor, **kwargs) if use_nbr else energy_fn(R, **kwargs)
-
-    warm_start = getattr(energy_fn, 'warm_start', None)
-    self.warm_start = warm_start
-    if warm_start is None:
-      force_fn = masked_force_fn(energy, free)
-      plain_init, apply_fn, observe = minimizer(method, force_fn, shift_fn, radii, dt, step)
-
-      def init_fn(R, warm, **kwargs):
-        return plain_init(R, **kwargs)
-
-      def energy_of(state, nbr, **kwargs):
-        return energy(observe(state)[0], nbr, **kwargs)
-    else:
-      # the energy carries state between evaluations (Morse-Witten: the contact
-      # forces, so that each step's solve starts from the last one)
-      init_fn, apply_fn, observe, energy_of = _warm_start_minimizer(
-          method, warm_start, free, shift_fn, radii, dt, step, use_nbr)
-    self._observe = observe
-    self._use_nbr = use_nbr
+    init_fn, apply_fn = minimizer(method, force_function(interaction, free), shift_fn, radii,
+                                  dt, step)
+    force_tol = self.force_tol
+    slots = 0 if record_every is None else chunk // record_every + 1
 
     def stats(F):
       norm = jnp.linalg.norm(F, axis=1)
@@ -324,145 +190,180 @@ class Equilibrator:
       return jnp.max(jnp.where(free, norm, 0.)), jnp.sum(jnp.where(free, norm, 0.)) / n_free
 
     def overflow(state, nbr):
-      over = (nbr.did_buffer_overflow != 0) if use_nbr else jnp.zeros((), bool)
-      return (over | _warm_overflow(state[1])) if warm_start is not None else over
+      over = state.energy_state.overflow
+      return over | (nbr.did_buffer_overflow != 0) if use_nbr else over
 
-    def run_chunk(state, nbr, budget, kwargs):
+    def run_chunk(state, nbr, budget, start, kwargs):
       def cond(carry):
-        state, nbr, k, maxf, hist = carry
-        return (k < budget) & (maxf > force_tol) & ~overflow(state, nbr)
+        state, nbr, k, maxf, _, _ = carry
+        return (k < budget) & (maxf > force_tol) & ~overflow(state, nbr) & jnp.isfinite(maxf)
 
       def body(carry):
-        state, nbr, k, _, hist = carry
+        state, nbr, k, _, hist, frames = carry
         state = apply_fn(state, neighbor=nbr, **kwargs)
-        position, F = observe(state)
         if use_nbr:
-          nbr = nbr.update(position)
-        maxf, meanf = stats(F)
+          nbr = nbr.update(state.position)
+        maxf, meanf = stats(state.force)
         hist = hist.at[k].set(jnp.stack([maxf, meanf]))
-        return state, nbr, k + 1, maxf, hist
+        if slots:
+          step = start + k + 1
+          # the multiples of record_every in (start, step], counted from 0
+          slot = jnp.where(step % record_every == 0,
+                           step // record_every - start // record_every - 1, slots)
+          frames = jax.tree_util.tree_map(
+              lambda buf, x: buf.at[slot].set(x, mode='drop'), frames,
+              (step, state.position, state.force, state.energy))
+        return state, nbr, k + 1, maxf, hist, frames
 
-      maxf0 = stats(observe(state)[1])[0]
+      maxf0 = stats(state.force)[0]
       hist = jnp.zeros((chunk, 2), radii.dtype)
-      state, nbr, k, maxf, hist = lax.while_loop(cond, body, (state, nbr, 0, maxf0, hist))
-      # the energy is evaluated once per chunk, inside the same compilation
-      return state, nbr, k, maxf, hist, energy_of(state, nbr, **kwargs)
+      frames = (-jnp.ones(slots, jnp.int32), jnp.zeros((slots, n, 3), radii.dtype),
+                jnp.zeros((slots, n, 3), radii.dtype), jnp.zeros(slots, radii.dtype))
+      state, nbr, k, maxf, hist, frames = lax.while_loop(
+          cond, body, (state, nbr, 0, maxf0, hist, frames))
+      return state, nbr, k, maxf, hist, frames
 
-    def init(R, nbr, warm, kwargs):
-      state = init_fn(R, warm, neighbor=nbr, **kwargs)
-      return state, stats(observe(state)[1]), energy_of(state, nbr, **kwargs)
+    def init(R, nbr, energy_state, kwargs):
+      state = init_fn(R, energy_state, neighbor=nbr, **kwargs)
+      return state, stats(state.force)
 
     self._run_chunk = jax.jit(run_chunk)
     self._init = jax.jit(init)
     # a parameter sweep as one batch: every point advances in the same chunk
-    self._run_chunk_batch = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, 0, 0)))
+    self._run_chunk_batch = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, 0, 0, 0)))
     self._init_batch = jax.jit(jax.vmap(init, in_axes=(None, None, 0, 0)))
 
-  def _new_warm(self, R, neighbor, grow=None):
-    """A fresh energy state at ``R`` (``()`` for an energy without one);
-    ``grow``: an earlier state, whose capacity the new one keeps (and
-    exceeds, if it overflowed)."""
-    if self.warm_start is None:
-      return ()
-    nbr = neighbor if self._use_nbr else None
-    if grow is None:
-      return self.warm_start[0](R, nbr)
-    return self.warm_start[0](R, nbr, grow=grow)
+  # -- host side ------------------------------------------------------------
 
-  def run(self, R, max_steps: int = 100_000, neighbor=None,
-          on_chunk: Optional[Callable] = None, progress: Optional[bool] = None,
-          stop_fn: Optional[Callable] = None, **energy_kwargs) -> Result:
-    """Equilibrate from positions ``R`` ``[n, 3]``.
+  def _neighbor(self, R, neighbor):
+    """The list for a run from ``R``: the one handed in (updated; it may be
+    stale or too small) or the last one updated, re-allocated on overflow."""
+    if self.neighbor_fn is None:
+      return None, 0
+    if neighbor is not None:
+      neighbor = neighbor.update(R)
+      if not bool(neighbor.did_buffer_overflow):
+        return neighbor, 0
+      return self._lists.at(R, fresh=True), 1
+    return self._lists.at(R), 0
 
-    Args:
-      max_steps: step budget; 0 evaluates the forces only.
-      neighbor: an allocated neighbour list (allocated from ``R`` if None).
-      on_chunk: ``on_chunk(step, R, F, energy)`` after each chunk, host side.
-      progress: show a tqdm bar (default: when stderr is a terminal).
-      stop_fn: ``stop_fn(R, neighbor) -> None or a reason`` after each chunk;
-        a reason ends the run (e.g. the model left its range of validity).
-      energy_kwargs: traced parameters passed to the energy function.
-    """
+  def _energy_state(self, R, neighbor, capacity):
+    return self.interaction.init(R, neighbor, capacity)
+
+  def _regrow(self, positions, neighbor, old, new, retries):
+    """``(neighbor, energy states)`` to redo an overflowed chunk with: a
+    re-allocated list if it overflowed, and fresh energy states at
+    ``positions`` (a list of the members' positions) with the grown capacity."""
+    if retries > MAX_REGROWTHS:
+      raise RuntimeError('the neighbour list (or the energy state) overflows however large it '
+                         'is made; the structure is exploding')
+    if neighbor is not None and bool(jnp.any(neighbor.did_buffer_overflow)):
+      capacity = neighbor.idx.shape[-1] if neighbor.idx.ndim == 2 else neighbor.idx.size
+      neighbor = self._lists.at(positions[0], fresh=True,
+                                extra_capacity=(retries - 1) * capacity // 2)
+    grown = next_capacity(new) if bool(jnp.any(new.overflow)) else next_capacity(old)
+    states = [self._energy_state(R, neighbor, grown) for R in positions]
+    capacity = states[0].capacity
+    for s in states[1:]:
+      capacity = _max_capacity(capacity, s.capacity)
+    if len(states) > 1:
+      states = [self._energy_state(R, neighbor, capacity) for R in positions]
+    return neighbor, states
+
+  def _chunk_report(self, run: _Run, state, nbr, k, maxf, hist, frames, realloc) -> Report:
+    """Book a chunk of ``k`` steps into ``run`` and report it."""
+    e = float(state.energy)
+    rows = np.column_stack([np.arange(run.steps + 1, run.steps + k + 1), hist[:k],
+                            np.full(k, np.nan)])
+    rows[-1, 3] = e
+    run.rows.append(rows)
+    run.steps += k
+    run.max_force, run.energy = float(maxf), e
+    if not np.isfinite(run.max_force):
+      run.reason = 'the forces are not finite'
+    recorded = [Frame(int(s), p, f, float(en)) for s, p, f, en in zip(*frames) if s >= 0]
+    if not recorded or recorded[-1].step != run.steps:
+      recorded.append(Frame(run.steps, np.asarray(state.position), np.asarray(state.force), e))
+    return Report(run.steps, k, state.position, state.force, e, run.max_force,
+                  float(hist[k - 1, 1]), rows, recorded, nbr, realloc)
+
+  def irun(self, R, max_steps: int = 100_000, neighbor=None, **energy_kwargs) -> Iterator[Report]:
+    """Equilibrate from positions ``R`` ``[n, 3]``, yielding a :class:`Report`
+    at step 0 and after each chunk, until converged, out of steps or the
+    forces are not finite (or the caller stops iterating)."""
     if max_steps < 0:
       raise FoamInputError(f'max_steps must be >= 0, got {max_steps}')
     R = jnp.asarray(R)
     kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
-    reallocations = 0
-    if self.neighbor_fn is not None:
-      if neighbor is not None:
-        # a list handed in may be stale or too small for R
-        neighbor = neighbor.update(R)
-        if bool(neighbor.did_buffer_overflow):
-          neighbor, reallocations = None, 1
-      if neighbor is None:
-        neighbor = self._lists.at(R)
-    observe, chunk = self._observe, self.chunk
-    warm = self._new_warm(R, neighbor, self._last_warm)
-    state, (max_force, mean_force), e = self._init(R, neighbor, warm, kw)
-    max_force, mean_force, e = float(max_force), float(mean_force), float(e)
-    position, F = observe(state)
-    steps, retries = 0, 0
-    records = [np.array([[0, max_force, mean_force, e]])]
-    if on_chunk is not None:
-      on_chunk(0, position, F, e)
-    bar = _progress(max_steps, progress if max_steps > 10 * chunk else False)
-    stop_reason = None
-    while steps < max_steps and not max_force <= self.force_tol and stop_reason is None:
-      budget = min(chunk, max_steps - steps)
-      new_state, new_nbr, k, maxf, hist, e = self._run_chunk(state, neighbor, budget, kw)
-      nbr_over = self.neighbor_fn is not None and bool(new_nbr.did_buffer_overflow)
-      warm_over = self.warm_start is not None and bool(_warm_overflow(new_state[1]))
-      if nbr_over or warm_over:
-        # redo the chunk from the last good state with a bigger list (or
-        # energy state); a chunk that overflows again gets ever more capacity
+    neighbor, reallocations = self._neighbor(R, neighbor)
+    estate = self._energy_state(R, neighbor, self._capacity)
+    state, (maxf, meanf) = self._init(R, neighbor, estate, kw)
+    run = _Run()
+    run.max_force, run.energy = float(maxf), float(state.energy)
+    rows = np.array([[0, run.max_force, float(meanf), run.energy]])
+    frame = Frame(0, np.asarray(state.position), np.asarray(state.force), run.energy)
+    yield Report(0, 0, state.position, state.force, run.energy, run.max_force, float(meanf),
+                 rows, [frame], neighbor, reallocations)
+    retries = 0
+    while run.steps < max_steps and not run.max_force <= self.force_tol and run.reason is None:
+      budget = min(self.chunk, max_steps - run.steps)
+      out = self._run_chunk(state, neighbor, budget, run.steps, kw)
+      new_state, new_nbr = out[0], out[1]
+      nbr_over = neighbor is not None and bool(new_nbr.did_buffer_overflow)
+      if nbr_over or bool(new_state.energy_state.overflow):
         retries += 1
-        if retries > 10:
-          raise RuntimeError('the neighbour list (or the energy state) overflows however '
-                             'large it is made; the structure is exploding')
-        position = observe(state)[0]
-        if nbr_over:
-          capacity = neighbor.idx.shape[-1] if neighbor.idx.ndim == 2 else neighbor.idx.size
-          neighbor = self._lists.at(position, fresh=True,
-                                    extra_capacity=(retries - 1) * capacity // 2)
-        if self.warm_start is not None:
-          # the energy state has the list's size; after its own overflow it grows
-          state = (state[0], self._new_warm(position, neighbor,
-                                            new_state[1] if warm_over else state[1]))
+        neighbor, (estate,) = self._regrow([state.position], new_nbr if nbr_over else neighbor,
+                                           state.energy_state, new_state.energy_state, retries)
+        state = state.set(energy_state=estate)
         reallocations += 1
         continue
       retries = 0
-      state, neighbor, k = new_state, new_nbr, int(k)
-      if not np.isfinite(float(maxf)):
-        stop_reason = 'the forces are not finite'
-      steps += k
-      max_force = float(maxf)
-      position, F = observe(state)
-      e = float(e)
-      records.append(_history_rows(steps - k, k, np.asarray(hist), e))
-      if on_chunk is not None:
-        on_chunk(steps, position, F, e)
-      if stop_fn is not None:
-        stop_reason = stop_fn(position, neighbor)
-      if bar is not None:
-        bar.update(k)
-        bar.set_postfix(max_force=f'{max_force:.2e}')
-    if bar is not None:
-      bar.close()
-    if self._lists is not None:
-      self._lists.keep(neighbor)
-    if self.warm_start is not None:
-      self._last_warm = state[1]
-    return Result(position, bool(max_force <= self.force_tol), steps, max_force, e,
-                  _history(records), neighbor, reallocations, stop_reason)
+      state, neighbor, k, hist = new_state, new_nbr, int(out[2]), np.asarray(out[4])
+      self._capacity = state.energy_state.capacity
+      if self._lists is not None:
+        self._lists.keep(neighbor)
+      yield self._chunk_report(run, state, neighbor, k, out[3], hist,
+                               [np.asarray(x) for x in out[5]], reallocations)
 
+  def run(self, R, max_steps: int = 100_000, neighbor=None, observers: Sequence = (),
+          progress: Optional[bool] = None, **energy_kwargs) -> Result:
+    """Equilibrate from positions ``R`` ``[n, 3]`` (see :meth:`irun`).
+
+    Args:
+      max_steps: step budget; 0 evaluates the forces only.
+      neighbor: an allocated neighbour list (else the last one, updated).
+      observers: :class:`Observer` (or plain ``fn(report)``, called after
+        every chunk); a returned string stops the run as its ``stop_reason``.
+      progress: show a tqdm bar (default: when stderr is a terminal and the
+        run is longer than 10 chunks).
+      energy_kwargs: traced parameters passed to the energy.
+    """
+    observers = [_as_observer(o) for o in observers]
+    if progress or (progress is None and max_steps > 10 * self.chunk):
+      observers.append(progress_bar(max_steps))
+    due = [0] * len(observers)
+    reason, rows = None, []
+    for report in self.irun(R, max_steps, neighbor, **energy_kwargs):
+      rows.append(report.history)
+      for m, o in enumerate(observers):
+        if report.steps >= due[m]:
+          due[m] = (report.steps // o.interval + 1) * o.interval
+          reason = reason or o.fn(report)
+      if reason is not None:
+        break
+    if not np.isfinite(report.max_force):
+      reason = 'the forces are not finite'
+    return Result(report.position, bool(report.max_force <= self.force_tol), report.steps,
+                  report.max_force, report.energy, _history(rows), report.neighbor,
+                  report.reallocations, reason)
 
   def run_batch(self, R, max_steps: int = 100_000, stop_fn: Optional[Callable] = None,
                 **batched_kwargs) -> list:
     """Equilibrate from ``R`` ``[n, 3]`` once per value of the traced energy
     parameters, all points at once: ``batched_kwargs`` are ``[b]`` arrays (e.g.
     ``r0=[0.5, 0.7, 0.9]``) and one compiled, vmapped chunk advances the ``b``
-    runs together (a point that converged, or that ``stop_fn(R) -> reason``
-    stopped, takes no more steps). All pairs only (no neighbour list).
+    runs together (a point that converged, or that ``stop_fn(R, **point
+    kwargs) -> reason`` stopped, takes no more steps). All pairs only.
     Returns one :class:`Result` per point."""
     if self.neighbor_fn is not None:
       raise FoamInputError('a batched sweep needs all pairs: this scene uses a neighbour list')
@@ -476,86 +377,47 @@ class Equilibrator:
     b = next(iter(sizes))[0]
     R = jnp.asarray(R)
 
-    def stack(states):
-      return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
-
     def member(tree, m):
       return jax.tree_util.tree_map(lambda x: x[m], tree)
-    warm = stack([self._new_warm(R, None)] * b)
-    state, (maxf, meanf), e = self._init_batch(R, None, warm, kw)
-    maxf, meanf, e = np.asarray(maxf), np.asarray(meanf), np.asarray(e)
-    steps, reallocations = np.zeros(b, int), np.zeros(b, int)
-    records = [[np.array([[0, maxf[m], meanf[m], e[m]]])] for m in range(b)]
-    reasons = [None] * b
-    retries = 0
+    estate = stack([self._energy_state(R, None, self._capacity)] * b)
+    state, (maxf, meanf) = self._init_batch(R, None, estate, kw)
+    runs = [_Run() for _ in range(b)]
+    for m, run in enumerate(runs):
+      run.max_force, run.energy = float(maxf[m]), float(state.energy[m])
+      run.rows.append(np.array([[0, run.max_force, float(meanf[m]), run.energy]]))
+    reallocations, retries = np.zeros(b, int), 0
 
     def active():
-      return (steps < max_steps) & ~(maxf <= self.force_tol) & np.array([r is None for r in reasons])
+      return np.array([r.steps < max_steps and not r.max_force <= self.force_tol
+                       and r.reason is None for r in runs])
     while active().any():
-      budget = np.where(active(), np.minimum(self.chunk, max_steps - steps), 0)
-      new_state, _, k, new_maxf, hist, new_e = self._run_chunk_batch(state, None, budget, kw)
-      over = (np.asarray(_warm_overflow(new_state[1])) if self.warm_start is not None
-              else np.zeros(b, bool))
+      budget = np.where(active(), np.minimum(self.chunk, max_steps - np.array([r.steps for r in runs])), 0)
+      starts = np.array([r.steps for r in runs])
+      out = self._run_chunk_batch(state, None, budget, starts, kw)
+      new_state = out[0]
+      over = np.asarray(new_state.energy_state.overflow)
       if over.any():
         retries += 1
-        if retries > 10:
-          raise RuntimeError('the energy state overflows however large it is made; '
-                             'the structure is exploding')
-        # a fresh state carries nothing of R but its size, so the batch takes
-        # the largest of its members' grown states for all of them
-        grown = [self._new_warm(self._observe(member(state, m))[0], None, member(new_state[1], m))
-                 for m in np.flatnonzero(over)]
-        largest = max(grown, key=lambda g: sum(x.size for x in jax.tree_util.tree_leaves(g)))
-        state = (state[0], stack([largest] * b))
+        _, states = self._regrow([member(state.position, m) for m in range(b)], None,
+                                 state.energy_state, new_state.energy_state, retries)
+        state = state.set(energy_state=stack(states))
         reallocations += over
         continue
       retries = 0
-      state, k, maxf, e = new_state, np.asarray(k), np.asarray(new_maxf), np.asarray(new_e)
-      hist = np.asarray(hist)
+      state = new_state
+      k, maxf, hist = np.asarray(out[2]), np.asarray(out[3]), np.asarray(out[4])
+      frames = [np.asarray(x) for x in out[5]]
       for m in np.flatnonzero(k):
-        records[m].append(_history_rows(steps[m], k[m], hist[m], e[m]))
-        if not np.isfinite(maxf[m]):
-          reasons[m] = 'the forces are not finite'
-        elif stop_fn is not None:
-          reasons[m] = stop_fn(self._observe(member(state, m))[0],
-                               **{key: v[m] for key, v in kw.items()})
-      steps += k
-    results = []
-    for m in range(b):
-      results.append(Result(self._observe(member(state, m))[0], bool(maxf[m] <= self.force_tol),
-                            int(steps[m]), float(maxf[m]), float(e[m]), _history(records[m]),
-                            None, int(reallocations[m]), reasons[m]))
-    return results
+        self._chunk_report(runs[m], member(state, m), None, int(k[m]), maxf[m], hist[m],
+                           [f[m] for f in frames], 0)
+        if runs[m].reason is None and stop_fn is not None:
+          runs[m].reason = stop_fn(member(state.position, m), **{key: v[m] for key, v in kw.items()})
+    self._capacity = state.energy_state.capacity
+    return [Result(member(state.position, m), bool(r.max_force <= self.force_tol), r.steps,
+                   r.max_force, r.energy, _history(r.rows), None, int(reallocations[m]), r.reason)
+            for m, r in enumerate(runs)]
 
 
-def _history_rows(start, k, hist, energy):
-  """``[k, 4]`` history rows (step, max force, mean force, energy) of a
-  chunk of ``k`` steps after step ``start``: ``hist`` ``[chunk, 2]``, the
-  energy only at its last step."""
-  rows = np.column_stack([np.arange(start + 1, start + k + 1), hist[:k], np.full(k, np.nan)])
-  rows[-1, 3] = energy
-  return rows
-
-
-def _history(records):
-  table = np.concatenate(records)
+def _history(rows):
+  table = np.concatenate(rows)
   return History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
-
-
-def _warm_overflow(warm):
-  if isinstance(warm, dict) and 'overflow' in warm:
-    return warm['overflow']
-  return jnp.zeros((), bool)
-
-
-def equilibrate(energy_fn: Callable, shift_fn: Callable, R, radii, free=None,
-                method: str = 'fire', force_tol: Optional[float] = None,
-                max_steps: int = 100_000, chunk: int = 500, neighbor_fn=None,
-                neighbor=None, dt: Optional[float] = None, step: Optional[float] = None,
-                on_chunk: Optional[Callable] = None, progress: Optional[bool] = None,
-                **energy_kwargs) -> Result:
-  """One-shot :class:`Equilibrator` run (compiles each call; build an
-  Equilibrator to reuse the compilation)."""
-  return Equilibrator(energy_fn, shift_fn, radii, free, method, force_tol, chunk,
-                      neighbor_fn, dt, step).run(R, max_steps, neighbor, on_chunk,
-                                                 progress, **energy_kwargs)

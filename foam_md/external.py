@@ -1,16 +1,25 @@
 """External potentials acting on bubble centres: cages and fields.
 
-Each factory returns ``energy_fn(R, **kwargs) -> scalar`` (energy in gamma R0^2)
-and a scene adds only the terms it declares. Parameters named in the factory can
-be overridden as keyword arguments at call time (e.g. ``r0`` in a sweep under
+Each term is a :class:`~foam_md.schema.Params` struct (the Python API object,
+the ``[[external]]`` table of a config, and what ``results.json`` records)
+whose :meth:`build` gives a stateless :class:`~foam_md.interaction.Interaction`.
+The energies are in gamma R0^2. Parameters named in an energy can be
+overridden as keyword arguments at call time (e.g. ``r0`` in a sweep under
 ``jax.vmap``). Fixed bubbles are not a potential: the minimisers take a mask.
+Walls (:class:`foam_md.walls.Wall`) are contacts of the bubble model, not
+potentials.
 """
-from typing import Callable
+from typing import Annotated, Callable
 
+import numpy as np
 import jax.numpy as jnp
 from jax_md import space as jmd_space
+from msgspec import Meta
 
-from foam_md.errors import FoamInputError
+from foam_md.interaction import Interaction, stateless
+from foam_md.schema import Params, check_vector
+
+Vector = tuple[float, float, float]
 
 
 def harmonic_cage(displacement: Callable, center=(0., 0., 0.), r0: float = 1.0,
@@ -24,11 +33,9 @@ def harmonic_cage(displacement: Callable, center=(0., 0., 0.), r0: float = 1.0,
     center: cage centre ``[3]``.
     r0: radius of the flat bottom (half the potential width).
     k: stiffness k_p (energy per length^2, gamma).
+  Returns:
+    ``energy_fn(R, r0=r0, k=k, center=center, **kwargs)``.
   """
-  if r0 < 0:
-    raise FoamInputError(f'harmonic_cage r0 must be >= 0, got {r0}')
-  if k <= 0:
-    raise FoamInputError(f'harmonic_cage k must be > 0, got {k}')
   center = jnp.asarray(center, dtype=float)
 
   def energy_fn(R, r0=r0, k=k, center=center, **kwargs):
@@ -50,9 +57,9 @@ def gravity(radii, bond_number: float, up=(0., 0., 1.)) -> Callable:
     radii: ``[n]`` bubble radii.
     bond_number: Bo = rho g R0^2 / gamma (>= 0).
     up: direction of buoyancy ``[3]``.
+  Returns:
+    ``energy_fn(R, bond_number=bond_number, **kwargs)``.
   """
-  if bond_number < 0:
-    raise FoamInputError(f'gravity bond_number must be >= 0, got {bond_number}')
   up = jnp.asarray(up, dtype=float)
   up = up / jnp.linalg.norm(up)
   weight = (4. * jnp.pi / 3.) * jnp.asarray(radii) ** 3
@@ -63,11 +70,29 @@ def gravity(radii, bond_number: float, up=(0., 0., 1.)) -> Callable:
   return energy_fn
 
 
-def sum_energies(*energy_fns: Callable) -> Callable:
-  """``energy_fn(R, **kwargs)`` summing the given terms (0 when none)."""
-  def energy_fn(R, **kwargs):
-    total = jnp.zeros((), R.dtype)
-    for fn in energy_fns:
-      total = total + fn(R, **kwargs)
-    return total
-  return energy_fn
+class HarmonicCage(Params, tag='harmonic_cage', tag_field='kind', kw_only=True):
+  """Cage ``V = k (|r - center| - r0)^2`` outside radius ``r0`` (eq. 8 of the
+  original study)."""
+  r0: Annotated[float, Meta(ge=0)] = 1.0
+  k: Annotated[float, Meta(gt=0)] = 1.0
+  center: Vector = (0., 0., 0.)
+
+  def __post_init__(self):
+    super().__post_init__()
+    check_vector(f'{self.where}.center', self.center)
+
+  def build(self, space, radii) -> Interaction:
+    return stateless(harmonic_cage(space.displacement, self.center, self.r0, self.k))
+
+
+class Gravity(Params, tag='gravity', tag_field='kind', kw_only=True):
+  """Buoyancy ``(4 pi / 3) Bo R^3`` along ``up`` on each bubble."""
+  bond_number: Annotated[float, Meta(ge=0)]
+  up: Vector = (0., 0., 1.)
+
+  def __post_init__(self):
+    super().__post_init__()
+    check_vector(f'{self.where}.up', self.up, nonzero=True)
+
+  def build(self, space, radii) -> Interaction:
+    return stateless(gravity(radii, self.bond_number, self.up))

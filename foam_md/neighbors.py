@@ -7,7 +7,42 @@ jitted function that takes a freshly allocated list compiles again. A
 (``NeighborList.update``, which keeps the structure) and allocates only when
 that overflows; a run, a sweep point and an analysis then share compilations.
 """
+from dataclasses import dataclass, field
+
+import numpy as np
 import jax
+from jax_md import partition
+
+
+@dataclass(frozen=True)
+class NeighborPolicy:
+  """How a scene's neighbour lists are made: jax-md ``OrderedSparse`` lists
+  with skin ``skin`` (``dr_threshold``), cell lists where the box allows
+  them (periodic, orthorhombic, at least 3 cells of ``cutoff + skin``) and
+  ``capacity_multiplier`` 1.5.
+
+  Attributes:
+    box: what ``partition.neighbor_list`` takes as its box (1 in free space).
+    kwargs: the other ``partition.neighbor_list`` arguments.
+  """
+  box: object
+  kwargs: dict = field(default_factory=dict)
+
+  @classmethod
+  def for_space(cls, space, cutoff: float, skin: float) -> 'NeighborPolicy':
+    box = space.side if space.periodic else 1.
+    cell_list_ok = (space.periodic and space.orthorhombic
+                    and np.diag(space.box).min() >= 3 * (cutoff + skin))
+    return cls(box, dict(dr_threshold=skin, disable_cell_list=not cell_list_ok,
+                         capacity_multiplier=1.5))
+
+  def neighbor_fn(self, space, cutoff: float, **extra):
+    """A jax-md neighbour list function with this policy and ``cutoff``
+    (a Python float: jax-md keeps it as the list's static cell size, and an
+    array there breaks the comparison of two lists' pytree structure)."""
+    kwargs = {'format': partition.OrderedSparse, **self.kwargs, **extra}
+    skin = kwargs.pop('dr_threshold')
+    return partition.neighbor_list(space.displacement, self.box, float(cutoff), skin, **kwargs)
 
 
 class ListKeeper:

@@ -54,6 +54,7 @@ import numpy as np
 import trimesh
 
 from foam_md.errors import FoamInputError
+from foam_md.physics import green, green_slope, single_contact_displacement
 
 # A snapped triangle must keep this fraction of its spherical orientation.
 _MIN_ORIENTATION = 0.2
@@ -61,22 +62,6 @@ _MIN_ORIENTATION = 0.2
 _MIN_RADIUS = 0.5
 _MAX_SUBDIVISIONS = 7
 _EXPORT_TYPES = {'.ply': 'ply', '.obj': 'obj', '.glb': 'glb', '.gltf': 'gltf'}
-
-
-def green(cos_theta):
-  """Morse-Witten Green's function G as a function of cos(theta).
-
-  G = -(1/4pi) [1/2 + (4/3) c + c ln((1 - c)/2)], with 1 - c clamped to
-  1e-15 so the contact point itself gives a large finite value.
-  """
-  c = np.asarray(cos_theta, dtype=float)
-  return -(0.5 + 4.0 / 3.0 * c + c * np.log(np.maximum(1.0 - c, 1e-15) / 2.0)) / (4.0 * np.pi)
-
-
-def _green_slope(c):
-  """dG/dc for `green`."""
-  gap = np.maximum(1.0 - c, 1e-15)
-  return -(4.0 / 3.0 + np.log(gap / 2.0) - c / gap) / (4.0 * np.pi)
 
 
 def facet_displacements(radius, directions, forces):
@@ -92,10 +77,8 @@ def facet_displacements(radius, directions, forces):
   radius, directions, forces = _contacts(radius, directions, forces)
   coupling = green(directions @ directions.T)
   np.fill_diagonal(coupling, 0.0)
-  # f ln f -> 0: a contact without force has no self term.
-  safe = np.where(forces > 0, forces, 1.0)
-  own = np.where(forces > 0, safe / (24 * np.pi) * (5 + 6 * np.log(safe / (8 * np.pi * radius))), 0.0)
-  return own - coupling @ forces
+  # (a contact without force has no self term: f ln f -> 0)
+  return single_contact_displacement(forces, radius) - coupling @ forces
 
 
 def bubble_mesh(center, radius, directions, forces, displacements=None, subdivisions=4, capped=True):
@@ -273,7 +256,7 @@ def _rim_angle(axis, away, limit, normals, forces, height, radius, scale):
     du = -np.sin(t)[:, None] * axis + np.cos(t)[:, None] * away
     cosines = u @ normals.T
     r = radius - green(cosines) @ forces
-    dr = -(_green_slope(cosines) * (du @ normals.T)) @ forces
+    dr = -(green_slope(cosines) * (du @ normals.T)) @ forces
     rising = dr * np.cos(t) - r * np.sin(t) > 0
     return rising | (scale * r * np.cos(t) > height)
 

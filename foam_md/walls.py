@@ -7,30 +7,28 @@ the wall as a contact like any other (Durian: a spring; Morse-Witten: a facet
 with ``x_iw = -delta_iw``). Walls act in real coordinates and are not wrapped
 by periodic boundaries.
 """
-from dataclasses import dataclass
 from typing import Sequence
 
+import msgspec
 import numpy as np
 import jax.numpy as jnp
 
 from foam_md.errors import FoamInputError
+from foam_md.schema import Params, check_number, check_vector
 
 
-@dataclass(frozen=True)
-class Wall:
+class Wall(Params, tag='wall', tag_field='kind'):
   """A planar wall. ``normal`` ``[3]`` (normalised on creation) points into the
   allowed region; the plane is ``normal . x = offset`` (length units R0)."""
-  normal: tuple
+  normal: tuple[float, float, float]
   offset: float = 0.0
 
   def __post_init__(self):
+    check_vector(f'{self.where}.normal', self.normal, nonzero=True)
+    check_number(f'{self.where}.offset', self.offset)
     n = np.asarray(self.normal, dtype=np.float64)
-    if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0:
-      raise FoamInputError(f'wall normal must be a non-zero 3-vector, got {self.normal}')
-    if not np.isfinite(self.offset):
-      raise FoamInputError(f'wall offset must be finite, got {self.offset}')
-    object.__setattr__(self, 'normal', tuple(n / np.linalg.norm(n)))
-    object.__setattr__(self, 'offset', float(self.offset))
+    msgspec.structs.force_setattr(self, 'normal', tuple(float(x) for x in n / np.linalg.norm(n)))
+    msgspec.structs.force_setattr(self, 'offset', float(self.offset))
 
 
 def wall_arrays(walls: Sequence[Wall]):
@@ -54,6 +52,7 @@ def check_inside(positions, radii, walls: Sequence[Wall]) -> None:
   bad = np.argwhere(s <= 0)
   if bad.size:
     i, w = bad[0]
+    normal = ', '.join(f'{x:.6g}' for x in walls[w].normal)
     raise FoamInputError(
         f'bubble {i} starts outside wall {w} (centre {s[i, w]:.4g} behind the plane '
-        f'normal={list(walls[w].normal)}, offset={walls[w].offset})')
+        f'normal = [{normal}], offset = {walls[w].offset:.6g})')

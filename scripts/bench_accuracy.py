@@ -4,7 +4,7 @@
     python scripts/bench_accuracy.py --quick         # fewer settings (~1.5 min)
     python scripts/bench_accuracy.py --png out.png --json out.json
 
-Knobs and references (errors against exact results, see shared/physics.md):
+Knobs and references (errors against the exact results of foam_md.analytic):
   * Morse-Witten solve tolerance ``tol`` and Newton iteration bound: energy per
     bubble of a periodic fcc crystal at liquid fraction 0.2 against the
     analytic crystal equation (solved with SciPy to 1e-15).
@@ -28,34 +28,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import brentq
-from scipy.special import lambertw
+
+from foam_md import analytic
 
 ROOT = Path(__file__).resolve().parent.parent
-PI = np.pi
-
-
-def green(c):
-  return -(0.5 + 4 / 3 * c + c * np.log((1 - c) / 2)) / (4 * PI)
-
-
-def fcc_reference(phi):
-  """(f, energy per bubble) of the monodisperse fcc crystal."""
-  S = 4 * green(0.5) + 2 * green(0.) + 4 * green(-0.5) + 5 / (24 * PI)
-  d = (4 * PI * np.sqrt(2) / (3 * (1 - phi))) ** (1 / 3)
-  x = d / 2 - 1
-  f = brentq(lambda f: f / (24 * PI) * (5 + 6 * np.log(f / (8 * PI))) - S * f - x, 1e-12, 0.56,
-             xtol=1e-16, rtol=1e-15)
-  e = 12 * f ** 2 / (8 * PI) * (np.log(8 * PI / f) - 4 / 3) + 6 * S * f ** 2
-  return f, e
-
-
-def pair_reference(r0, k=1.):
-  """Lambert W equilibrium of two unit bubbles at +-r in the cage (result 3)."""
-  def f_of(x):
-    return float(np.real(4 * PI * x / lambertw(np.exp(5 / 6) * x / 2, -1)))
-  return brentq(lambda r: f_of(r - 1) - 2 * k * (r - r0), r0 + 1e-12, 1. - 1e-12,
-                xtol=1e-16, rtol=1e-15)
 
 
 def _time(fn, repeat=3):
@@ -77,7 +53,7 @@ def run_all(quick, float32=False):
   rows = []
   label = 'float32' if float32 else 'float64'
   # --- Morse-Witten solve tolerance and iterations: fcc crystal energy
-  _, e_ref = fcc_reference(0.2)
+  e_ref = analytic.fcc(0.2).energy
   R, radii, box = structures.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
   tols = [1e-4, 1e-6, 1e-8, 1e-10, 1e-12] if not float32 else [1e-3, 1e-4, 1e-5, 1e-6]
   if quick:
@@ -102,7 +78,7 @@ def run_all(quick, float32=False):
                      error=abs(e - e_ref) / e_ref, error_kind='rel. fcc energy',
                      default=its == 50, note=f'valid={bool(sol.valid)}'))
   # --- equilibration force tolerance, minimiser: two bubbles in the cage
-  r_ref = pair_reference(0.9)
+  r_ref = analytic.morse_witten_cage(0.9).position
   pair = structures.bubble_pair(2.0).positions
   scene = Scene(pair, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=0.9)])
   ftols = [1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12] if not float32 else [1e-2, 1e-3, 1e-4, 1e-5]

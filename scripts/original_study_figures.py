@@ -26,23 +26,11 @@ import matplotlib  # noqa: E402
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from scipy.optimize import brentq  # noqa: E402
-from scipy.special import lambertw  # noqa: E402
 
-from foam_md import structures  # noqa: E402
+from foam_md import analytic, structures  # noqa: E402
 from foam_md.scene import HarmonicCage, Model, Scene  # noqa: E402
 
 K_P, K_D = 1.0, 0.5
-
-
-def lambert_force(x):
-  """Single-contact Morse-Witten force for a facet displacement x < 0."""
-  return 4 * np.pi * x / lambertw(np.exp(5 / 6) * x / 2, -1).real
-
-
-def mw_r_star(r0):
-  return brentq(lambda r: lambert_force(r - 1) - 2 * K_P * (r - r0), r0 + 1e-14, 1 - 1e-15,
-                xtol=1e-15, rtol=1e-15)
 
 
 def sweep(model, r0s):
@@ -63,18 +51,13 @@ def two_bubble_figure(model, out):
   r, energy = sweep(model, r0s)
   fine = np.linspace(0.5, 1.1, 400)
   if model == 'durian':
-    r_exact = lambda r0: (K_P * r0 + K_D) / (K_P + K_D)
-    e_exact = lambda r0: np.where(r0 < 1, 4 / 9 * (1 - r0) ** 2, 0.)
+    r_exact = lambda r0: analytic.durian_cage(r0, K_P, K_D).position
+    e_exact = lambda r0: analytic.durian_cage(r0, K_P, K_D).energy
     title, label = 'Durian', r'$r^* = (k_p r_0 + k_D)/(k_p + k_D)$'
   else:
-    r_exact = np.vectorize(mw_r_star)
-
-    def e_exact(r0):
-      r0 = np.atleast_1d(r0)
-      x = np.array([mw_r_star(v) - 1 if v < 1 else 0. for v in r0])
-      f = np.array([lambert_force(v) if v < 0 else 0. for v in x])
-      safe = np.where(f > 0, f, 1.)
-      return np.where(f > 0, 2 * f ** 2 / (8 * np.pi) * (np.log(8 * np.pi / safe) - 4 / 3), 0.)
+    r_exact = np.vectorize(lambda r0: analytic.morse_witten_cage(r0, K_P).position)
+    # for r0 >= 1 the bubbles do not touch
+    e_exact = np.vectorize(lambda r0: analytic.morse_witten_cage(r0, K_P).energy if r0 < 1 else 0.)
     title, label = 'Morse-Witten', r'$f(r^*-1) = 2k_p(r^*-r_0)$, Lambert $W_{-1}$'
   fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
   a.plot(fine, e_exact(fine), 'k-', label='analytic')

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 from scipy.optimize import minimize_scalar
 
-from foam_md import durian, external, space, structures
+from foam_md import analytic, durian, external, space, structures
 from foam_md.walls import Wall
 
 K_D = 0.5   # default Durian spring constant gamma / 2
@@ -79,7 +79,8 @@ R0_SWEEP = np.array([0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99])
 
 def test_two_bubble_cage_equilibrium_analytic():
   r_newton = np.asarray(_cage_newton(jnp.asarray(R0_SWEEP)))
-  r_exact = (K_P * R0_SWEEP + K_D) / (K_P + K_D)
+  cage = analytic.durian_cage(R0_SWEEP, K_P, K_D)
+  r_exact = cage.position
   np.testing.assert_allclose(r_newton, r_exact, rtol=0, atol=1e-12)
   # an independent minimiser (Brent, no derivatives) on the same 1D energy
   for r0, r_ref in zip(R0_SWEEP, r_exact):
@@ -92,8 +93,7 @@ def test_two_bubble_cage_equilibrium_analytic():
   assert np.max(np.abs(grad)) < 1e-12
   # overlap energy (4/9)(1 - r0)^2 and contact force k_D delta = 2 k_p (r - r0)
   overlap_energy = np.asarray(jax.vmap(PAIR_ENERGY)(R))
-  np.testing.assert_allclose(overlap_energy, 4. / 9. * (1 - R0_SWEEP) ** 2, rtol=1e-12,
-                             atol=1e-15)
+  np.testing.assert_allclose(overlap_energy, cage.energy, rtol=1e-12, atol=1e-15)
   force = np.asarray(durian.contact_force(2. - 2. * r_exact, K_D))
   np.testing.assert_allclose(force, 2 * K_P * (r_exact - R0_SWEEP), rtol=1e-12)
   # and the pair force alone is k_D delta along the centre line, outwards

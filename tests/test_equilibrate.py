@@ -1,19 +1,24 @@
-"""Minimisers: convergence to analytic equilibria, fixed bubbles, neighbour-list
-overflow redo, history records, interrupted runs keep their frames."""
+"""The run loop: convergence to analytic equilibria, fixed bubbles, neighbour-list
+and energy-state overflow redo (single and batched), history records, frames
+recorded inside chunks, observers, interrupted runs keep their frames."""
 import numpy as np
 import jax.numpy as jnp
 import pytest
 import ase.io
 
 from foam_md import outputs, structures
-from foam_md.equilibrate import METHODS
-from foam_md.scene import HarmonicCage, Model, Scene
+from foam_md.equilibrate import Equilibrator, Observer
+from foam_md.external import HarmonicCage
+from foam_md.interaction import stateless
+from foam_md.minimize import METHODS
+from foam_md.models import Durian, MorseWitten
+from foam_md.scene import Scene
 
 
 @pytest.fixture(scope='module')
 def durian_pair_scene():
   # two unit bubbles in the cage k_p = 1: r* = (k_p r0 + k_D) / (k_p + k_D)
-  return Scene(structures.bubble_pair(2.0).positions, 1.0, model=Model('durian'),
+  return Scene(structures.bubble_pair(2.0).positions, 1.0, model=Durian(),
                externals=[HarmonicCage(r0=0.9)])
 
 
@@ -36,10 +41,10 @@ def fcc_cell():
 
 @pytest.mark.parametrize('method', METHODS)
 def test_fixed_bubbles_never_move(fcc_cell, method):
-  scene = Scene(fcc_cell, 1.0, model=Model('durian'), fixed='outer')
+  scene = Scene(fcc_cell, 1.0, model=Durian(), fixed='outer')
   frames = []
   result = scene.equilibrate(method=method, chunk=20,
-                             on_chunk=lambda step, R, F, e: frames.append(np.asarray(R)))
+                             observers=[lambda report: frames.append(np.asarray(report.position))])
   assert result.converged
   for R in frames:
     np.testing.assert_array_equal(R[1:], fcc_cell[1:])
@@ -47,7 +52,7 @@ def test_fixed_bubbles_never_move(fcc_cell, method):
 
 
 def test_history_records_every_step_and_logged_energies(fcc_cell):
-  scene = Scene(fcc_cell, 1.0, model=Model('durian'), fixed='outer')
+  scene = Scene(fcc_cell, 1.0, model=Durian(), fixed='outer')
   result = scene.equilibrate(chunk=25)
   h = result.history
   assert h.step[0] == 0 and h.step[-1] == result.steps == len(h.step) - 1
@@ -60,7 +65,7 @@ def test_history_records_every_step_and_logged_energies(fcc_cell):
 
 
 def test_max_steps_zero_evaluates_only(fcc_cell):
-  scene = Scene(fcc_cell, 1.0, model=Model('durian'), fixed='outer')
+  scene = Scene(fcc_cell, 1.0, model=Durian(), fixed='outer')
   result = scene.equilibrate(max_steps=0)
   assert result.steps == 0 and not result.converged
   np.testing.assert_array_equal(np.asarray(result.position), fcc_cell)
@@ -75,22 +80,22 @@ def test_neighbor_list_overflow_is_redone_not_silent():
   R = rng.uniform(-12., 12., size=(80, 3))
   radii = rng.uniform(0.9, 1.1, size=80)
   cage = [HarmonicCage(r0=0., k=0.05)]
-  scene = Scene(R, radii, None, Model('durian'), cage, neighbor_list=True)
+  scene = Scene(R, radii, None, Durian(), cage, neighbor_list=True)
   result = scene.equilibrate(chunk=100)
   assert result.reallocations >= 1 and result.converged
   # no pair was missed: the all-pairs forces vanish at the final state too
-  all_pairs = Scene(R, radii, None, Model('durian'), cage, neighbor_list=False)
+  all_pairs = Scene(R, radii, None, Durian(), cage, neighbor_list=False)
   F = all_pairs.forces(result.position)
   assert np.linalg.norm(F, axis=1).max() < 1e-9
-  assert all_pairs.analyse(result.position)['energy']['total'] == pytest.approx(result.energy, rel=1e-12)
-  assert len(all_pairs.analyse(result.position)['contacts']) > 150
+  assert all_pairs.analyse(result.position).energy['total'] == pytest.approx(result.energy, rel=1e-12)
+  assert len(all_pairs.analyse(result.position).contacts) > 150
 
 
 def test_neighbor_list_and_all_pairs_reach_the_same_crystal():
   atoms = structures.fcc_crystal(0.2, (3, 3, 3))
   R, radii, box = structures.to_arrays(atoms)
   R = R + np.random.default_rng(0).normal(scale=0.03, size=R.shape)
-  results = [Scene(R, radii, box, Model('durian'), neighbor_list=nl).equilibrate()
+  results = [Scene(R, radii, box, Durian(), neighbor_list=nl).equilibrate()
              for nl in (True, False)]
   assert all(r.converged for r in results)
   np.testing.assert_allclose(np.asarray(results[0].position), np.asarray(results[1].position),
@@ -98,42 +103,65 @@ def test_neighbor_list_and_all_pairs_reach_the_same_crystal():
   assert results[0].energy == pytest.approx(results[1].energy, rel=1e-12)
 
 
-def test_interrupted_run_keeps_written_frames(tmp_path, fcc_cell):
-  scene = Scene(fcc_cell, 1.0, model=Model('durian'), fixed='outer')
-  writer = outputs.TrajectoryWriter(tmp_path / 'trajectory.extxyz', scene.to_atoms())
+def _write_frames(writer):
+  def write(report):
+    for frame in report.frames:
+      writer.write(frame.step, frame.position, frame.force, frame.energy)
+  return write
 
-  def on_chunk(step, R, F, e):
-    writer.write(step, R, F, e)
+
+def test_interrupted_run_keeps_written_frames(tmp_path, fcc_cell):
+  scene = Scene(fcc_cell, 1.0, model=Durian(), fixed='outer')
+  writer = outputs.TrajectoryWriter(tmp_path / 'trajectory.extxyz', scene.to_atoms())
+  write = _write_frames(writer)
+
+  def write_then_stop(report):
+    write(report)
     if writer.frames == 3:
       raise KeyboardInterrupt
 
   with pytest.raises(KeyboardInterrupt):
-    scene.equilibrate(chunk=5, on_chunk=on_chunk)
+    scene.equilibrate(chunk=5, observers=[write_then_stop])
   frames = ase.io.read(tmp_path / 'trajectory.extxyz', index=':')
   assert [f.info['step'] for f in frames] == [0, 5, 10]
   np.testing.assert_array_equal(frames[0].arrays['radius'], np.ones(13))
   np.testing.assert_array_equal(frames[0].arrays['fixed'], np.arange(13) > 0)
 
 
-def test_warm_started_fire_follows_jax_md_fire(fcc_cell):
-  # the Morse-Witten minimiser threads the contact forces through FIRE; with
-  # every step solved to the full tolerance (step_tol = 0) its steps must be
-  # jax-md's FIRE steps (solved from scratch every time)
-  import jax
-  from jax_md import minimize
-  from foam_md.equilibrate import masked_force_fn
-  scene = Scene(fcc_cell, 1.0, model=Model('morse_witten', step_tol=0.), fixed='outer')
-  steps = 60
-  warm = scene.equilibrate(max_steps=steps, chunk=steps, dt=0.05)
-  # the warm-start path was the one used
-  assert scene.equilibrator(chunk=steps, dt=0.05).warm_start is not None
-  cold_energy = lambda R: scene.energy_fn(R, None)  # no warm_start attribute
-  force = masked_force_fn(cold_energy, scene.free)
-  init, apply = minimize.fire_descent(force, scene.space.shift, dt_start=0.05, dt_max=0.2)
-  state = jax.jit(lambda R: jax.lax.fori_loop(0, steps, lambda _, s: apply(s), init(R)))(
-      jnp.asarray(fcc_cell))
-  assert warm.steps == steps
-  np.testing.assert_allclose(np.asarray(warm.position), np.asarray(state.position), atol=1e-10)
+def test_frames_are_recorded_inside_a_chunk_at_their_own_steps(fcc_cell):
+  # a frame every 3 steps while the chunk is 10 steps long: the cadence of
+  # the trajectory does not set the compiled chunk
+  scene = Scene(fcc_cell, 1.0, model=Durian(), fixed='outer')
+  frames, chunk_ends = [], []
+
+  def collect(report):
+    frames.extend(report.frames)
+    chunk_ends.append(report.steps)
+  result = scene.equilibrate(chunk=10, record_every=3, max_steps=25, observers=[collect])
+  assert chunk_ends == [0, 10, 20, 25] and result.steps == 25
+  assert [f.step for f in frames] == [0, 3, 6, 9, 10, 12, 15, 18, 20, 21, 24, 25]
+  # each frame is the state a run of that many steps ends in
+  for frame in frames[1:6]:
+    alone = scene.equilibrate(max_steps=frame.step)
+    np.testing.assert_allclose(frame.position, np.asarray(alone.position), atol=1e-14)
+    np.testing.assert_allclose(frame.force, scene.forces(alone.position), atol=1e-15)
+    assert frame.energy == pytest.approx(alone.energy, rel=1e-14)
+
+
+def test_observers_run_at_their_own_interval_and_can_stop_a_run(fcc_cell):
+  scene = Scene(fcc_cell, 1.0, model=Durian(), fixed='outer')
+  seen = []
+
+  def every_50(report):
+    seen.append(report.steps)
+
+  def stop_at_60(report):
+    return 'asked to stop' if report.steps >= 60 else None
+  result = scene.equilibrate(chunk=20, max_steps=1000, method='descent',
+                             observers=[Observer(every_50, interval=50), stop_at_60])
+  # called at step 0 and at the first chunk end at or after 50
+  assert seen == [0, 60] and result.steps == 60 and result.stop_reason == 'asked to stop'
+  assert not result.converged
 
 
 def test_morse_witten_slot_table_regrows_when_contacts_form():
@@ -141,12 +169,10 @@ def test_morse_witten_slot_table_regrows_when_contacts_form():
   # candidate (slot table of 4 per bubble), at the end the centre has 12
   # contacts. Each overflow redoes its chunk with a bigger table; the run ends
   # where a solve from scratch at every step (no energy state) ends.
-  from foam_md.equilibrate import Equilibrator
   R = structures.fcc_cluster(0.2).positions * 1.15
-  scene = Scene(R, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=1.9)],
+  scene = Scene(R, 1.0, model=MorseWitten(), externals=[HarmonicCage(r0=1.9)],
                 neighbor_list=True)
-  eq = scene.equilibrator(chunk=50)
-  assert eq._new_warm(jnp.asarray(R), scene.allocate())['slots'].contact.shape == (13, 4)
+  assert scene.parts.minimised.init(jnp.asarray(R), scene.allocate()).capacity == 4
   result = scene.equilibrate(chunk=50)
   assert result.converged and result.reallocations >= 2 and result.stop_reason is None
   # a second run starts with the table the first one grew to: no redo
@@ -154,10 +180,11 @@ def test_morse_witten_slot_table_regrows_when_contacts_form():
   assert again.reallocations == 0 and again.steps == result.steps
   np.testing.assert_allclose(np.asarray(again.position), np.asarray(result.position), atol=1e-13)
   report = scene.analyse(result.position)
-  assert report['valid'] and max(sum(c['i'] == b or c.get('j') == b for c in report['contacts'])
-                                 for b in range(13)) == 12
-  plain = Scene(R, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=1.9)])
-  cold = Equilibrator(lambda R, **kw: plain.energy_fn(R, None, **kw), plain.space.shift,
+  assert report.valid and max(sum(c['i'] == b or c.get('j') == b for c in report.contacts)
+                              for b in range(13)) == 12
+  # the energy solved from scratch at every step, as a stateless interaction
+  plain = Scene(R, 1.0, model=MorseWitten(), externals=[HarmonicCage(r0=1.9)])
+  cold = Equilibrator(stateless(plain.energy_fn, uses_neighbor=True), plain.space.shift,
                       plain.radii, chunk=50, dt=0.05).run(R)
   assert cold.converged
   np.testing.assert_allclose(np.asarray(result.position), np.asarray(cold.position), atol=1e-9)
@@ -167,7 +194,7 @@ def test_batched_morse_witten_runs_match_their_own_runs():
   # one vmapped chunk for two cage radii, from an open cluster whose slot
   # table (4 per bubble at the start) must grow for both points
   R = structures.fcc_cluster(0.2).positions * 1.15
-  scene = Scene(R, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=1.9)])
+  scene = Scene(R, 1.0, model=MorseWitten(), externals=[HarmonicCage(r0=1.9)])
   r0 = np.array([1.9, 2.0])
   batch = scene.equilibrate_batch(chunk=50, r0=r0)
   for result, r in zip(batch, r0):
@@ -182,20 +209,19 @@ def test_durian_minimiser_skips_pairs_of_fixed_bubbles(neighbor_list):
   # the 13-cell with 12 fixed bubbles: the minimiser's energy has the 12
   # pairs of the free centre (not all 78), plus the fixed pairs' constant; it
   # takes the same steps as the full energy and reports the full energy
-  from foam_md.equilibrate import Equilibrator
   R = structures.fcc_cluster(0.2).positions.copy()
   R[0] += [0.08, 0.05, -0.03]
-  scene = Scene(R, 1.0, model=Model('durian'), fixed='outer', neighbor_list=neighbor_list)
-  neighbor_fn, moving, fixed_energy = scene._moving
+  scene = Scene(R, 1.0, model=Durian(), fixed='outer', neighbor_list=neighbor_list)
+  moving = scene.parts.minimised_neighbor_fn
   if neighbor_list:
-    assert int(np.sum(neighbor_fn.allocate(jnp.asarray(R)).idx[1] < 13)) == 12
-  full = lambda R, *nbr, **kw: scene.energy_fn(R, *(nbr or (None,)), **kw)
-  reference = Equilibrator(full, scene.space.shift, scene.radii, scene.free, force_tol=1e-12,
-                           neighbor_fn=scene.neighbor_fn, dt=0.1).run(R)
+    assert int(np.sum(moving.allocate(jnp.asarray(R)).idx[1] < 13)) == 12
+  reference = Equilibrator(scene.interaction, scene.space.shift, scene.radii, scene.free,
+                           force_tol=1e-12, neighbor_fn=scene.neighbor_fn, dt=0.1).run(R)
   result = scene.equilibrate(force_tol=1e-12)
   assert result.converged and result.steps == reference.steps
   np.testing.assert_allclose(np.asarray(result.position), np.asarray(reference.position),
                              atol=1e-14)
   assert result.energy == pytest.approx(reference.energy, rel=1e-13)
-  assert result.energy == pytest.approx(scene.analyse(result.position)['energy']['total'], rel=1e-13)
-  assert fixed_energy(R) > 0
+  assert result.energy == pytest.approx(scene.analyse(result.position).energy['total'], rel=1e-13)
+  state = scene.parts.minimised.init(jnp.asarray(R), moving.allocate(jnp.asarray(R)) if moving else None)
+  assert float(state.energy) > 0

@@ -1,9 +1,10 @@
 """Accuracy tests of the Morse-Witten model (foam_md.morse_witten).
 
-References are independent of foam_md: the analytic results of
-``shared/physics.md`` (Lambert W laws, crystal equations solved with SciPy) and
-a dense NumPy/SciPy implementation of the convex problem min_{f>=0} Phi(f)
-written from the equations of physics.md (``RefProblem`` below).
+References are independent of the solver: the analytic results of
+``foam_md.analytic`` (Lambert W laws, crystal and capillary equations solved
+with SciPy) and a dense NumPy/SciPy implementation of the convex problem
+min_{f>=0} Phi(f) (``RefProblem`` below), both built on the formulas of
+``foam_md.physics`` (which tests/test_physics.py checks).
 
 Compilation dominates the run time, so every system is built and jitted once per
 module (lazily, in module-scoped fixtures) and one jitted function returns the
@@ -17,12 +18,10 @@ import pytest
 import jax
 import jax.numpy as jnp
 from jax_md import space as jmd_space
-from scipy import integrate
-from scipy.optimize import brentq, fsolve, minimize
+from scipy.optimize import brentq, minimize
 from scipy.spatial.transform import Rotation
-from scipy.special import lambertw
 
-from foam_md import external, morse_witten as mw, space, structures
+from foam_md import analytic, external, morse_witten as mw, physics, space, structures
 from foam_md.walls import Wall
 
 PI = np.pi
@@ -31,32 +30,6 @@ TOL = 1e-12   # float64 solver tolerance on |x_i + x_j + delta|
 
 
 # =========================================================== NumPy reference
-def green_np(c):
-  c = np.clip(c, -1., 1.)
-  return -(0.5 + 4. / 3. * c + c * np.log(np.maximum(1. - c, 1e-300) / 2.)) / (4. * PI)
-
-
-def _fsafe(f):
-  return np.where(f > 0, f, 1.)
-
-
-def psi_np(f, R):
-  return np.where(f > 0, f ** 2 / (8 * PI) * (np.log(8 * PI * R / _fsafe(f)) - 1 / 3), 0.)
-
-
-def dpsi_np(f, R):
-  return np.where(f > 0, f / (4 * PI) * (np.log(8 * PI * R / _fsafe(f)) - 5 / 6), 0.)
-
-
-def d2psi_np(f, R):
-  return (np.log(8 * PI * R / np.where(f > 0, f, 1e-300)) - 11 / 6) / (4 * PI)
-
-
-def x_self_np(f, R=1.):
-  """Facet displacement of a bubble from its own contact force."""
-  return f / (24 * PI) * (5 + 6 * np.log(f / (8 * PI * R)))
-
-
 class RefProblem:
   """Phi(f) = sum psi + 1/2 f.K.f - f.delta over ALL bubble pairs (and walls),
   dense, with the minimum image of an orthorhombic box. Contacts are ordered as
@@ -88,22 +61,23 @@ class RefProblem:
       idx = np.flatnonzero((self.i == b) | (self.j == b))
       first = self.i[idx] == b
       v = self.dir[idx] * np.where(first, 1., -1.)[:, None]
-      Gb = green_np(v @ v.T)
+      Gb = physics.green(v @ v.T)
       np.fill_diagonal(Gb, 0.)
       self.K[np.ix_(idx, idx)] += Gb
       self.members.append((idx, first, Gb, radii[b]))
 
   def value(self, f):
-    return (np.sum(psi_np(f, self.Ri) + np.where(self.pair, psi_np(f, self.Rj), 0.))
+    return (np.sum(physics.psi(f, self.Ri) + np.where(self.pair, physics.psi(f, self.Rj), 0.))
             + 0.5 * f @ self.K @ f - f @ self.delta)
 
   def grad(self, f):
     """dPhi/df_c = -(x_ic + x_jc + delta_c)."""
-    return (dpsi_np(f, self.Ri) + np.where(self.pair, dpsi_np(f, self.Rj), 0.)
+    return (physics.dpsi(f, self.Ri) + np.where(self.pair, physics.dpsi(f, self.Rj), 0.)
             + self.K @ f - self.delta)
 
   def hess(self, f):
-    return np.diag(d2psi_np(f, self.Ri) + np.where(self.pair, d2psi_np(f, self.Rj), 0.)) + self.K
+    return (np.diag(physics.d2psi(f, self.Ri) + np.where(self.pair, physics.d2psi(f, self.Rj), 0.))
+            + self.K)
 
   def solve(self):
     """L-BFGS-B with bounds f >= 0, then dense projected Newton on the support."""
@@ -133,31 +107,8 @@ class RefProblem:
     E = np.zeros(self.n)
     for b, (idx, _, Gb, Rb) in enumerate(self.members):
       fb = f[idx]
-      E[b] = (np.sum(np.where(fb > 0, fb ** 2 / (8 * PI) * (np.log(8 * PI * Rb / _fsafe(fb)) - 4 / 3), 0.))
-              + 0.5 * fb @ Gb @ fb)
+      E[b] = np.sum(physics.self_energy(fb, Rb)) + 0.5 * fb @ Gb @ fb
     return E
-
-
-# ============================================================ analytic laws
-def lambert_single(x, R=1.):
-  """physics.md 1: x = (f/4pi)(5/6 + ln(f/8piR))  <=>  f = 4pi x / W_{-1}(e^{5/6} x / 2R)."""
-  return np.real(4 * PI * x / lambertw(np.exp(5 / 6) * x / (2 * R), -1))
-
-
-def lambert_plates(x, R=1.):
-  """physics.md 2: x = (f/4pi) ln(f/8piR)  <=>  f = 4pi x / W_{-1}(x / 2R)."""
-  return np.real(4 * PI * x / lambertw(x / (2 * R), -1))
-
-
-S_FCC = 4 * green_np(0.5) + 2 * green_np(0.) + 4 * green_np(-0.5) + 5 / (24 * PI)
-
-
-def fcc_analytic(phi):
-  """physics.md 4: f, energy per bubble and pressure of the monodisperse fcc crystal."""
-  d = structures.nn_distance(phi)
-  f = brentq(lambda f: x_self_np(f) - S_FCC * f - (d / 2 - 1), 1e-12, 0.56, xtol=1e-16, rtol=1e-15)
-  energy = 12 * f ** 2 / (8 * PI) * (np.log(8 * PI / f) - 4 / 3) + 6 * S_FCC * f ** 2
-  return f, energy, 12 * f * d * (1 - phi) / (8 * PI)
 
 
 # ================================================================== helpers
@@ -217,39 +168,6 @@ def general_periodic(box_diagonal):
   return displacement
 
 
-# ========================================================= green, psi, dpsi
-def test_green_function_and_single_contact_potential():
-  deg = np.array([60., 90., 120., 180.])
-  G = np.asarray(mw.green(jnp.cos(jnp.deg2rad(jnp.asarray(deg)))))
-  np.testing.assert_allclose(G[[0, 2]], [-0.0376815, 0.0018164], rtol=0, atol=5e-8)
-  np.testing.assert_allclose(G[[1, 3]], [-1 / (8 * PI), 5 / (24 * PI)], rtol=1e-14)
-  assert abs(S_FCC - (-0.1567232)) < 5e-8
-  c = np.linspace(-1, 0.999999, 301)
-  np.testing.assert_allclose(np.asarray(mw.green(jnp.asarray(c))), green_np(c), rtol=1e-13,
-                             atol=1e-16)
-  assert np.isfinite(float(mw.green(1.)))
-  # no l=0 part (volume kept) and no l=1 part (centre kept)
-  green_jit = jax.jit(mw.green)
-  green = lambda c: float(green_jit(c))
-  l0 = integrate.quad(green, -1, 1, limit=200)[0]
-  l1 = integrate.quad(lambda c: green(c) * c, -1, 1, limit=200)[0]
-  assert abs(l0) < 1e-10 and abs(l1) < 1e-10
-  # psi' = dpsi, psi'' = d2psi, x_self = -dpsi (values in float64, R != 1)
-  f = jnp.asarray([1e-6, 0.01, 0.1, 0.5, 1.5])
-  R = 1.3
-  d_psi, d_dpsi = jax.jit(lambda f: (jax.grad(lambda f: jnp.sum(mw.psi(f, R)))(f),
-                                     jax.grad(lambda f: jnp.sum(mw.dpsi(f, R)))(f)))(f)
-  np.testing.assert_allclose(np.asarray(d_psi), np.asarray(mw.dpsi(f, R)), rtol=1e-13)
-  np.testing.assert_allclose(np.asarray(d_dpsi), np.asarray(mw.d2psi(f, R)), rtol=1e-13)
-  np.testing.assert_allclose(np.asarray(mw.single_contact_displacement(f, R)),
-                             x_self_np(np.asarray(f), R), rtol=1e-13)
-  np.testing.assert_allclose(np.asarray(mw.psi(f, R)), psi_np(np.asarray(f), R), rtol=1e-13)
-  assert float(mw.psi(0., 1.)) == 0. and float(mw.dpsi(0., 1.)) == 0.
-  # convexity bound 8 pi R e^{-11/6}
-  assert abs(mw.CONVEXITY_LIMIT - 4.0182) < 1e-4
-  assert abs(float(mw.d2psi(mw.CONVEXITY_LIMIT, 1.))) < 1e-14
-
-
 # ============================================ single contact against a wall
 # One compiled system serves the wall, buoyancy, cage and coincident-bubble
 # tests: bubbles 0, 1 (R = 1) and 2 (R = 1.7) above a floor. Unused bubbles
@@ -295,13 +213,13 @@ def test_single_wall_contact_lambert_w(shared_system):
     for b, bubble in enumerate(WALL_BUBBLES):
       x = -delta[s, b]
       R = WALL_RADII[b]
-      f_law = lambert_single(x, R) if x < 0 else 0.
+      f_law = analytic.single_contact_force(x, R) if x < 0 else 0.
       assert abs(f[b] - f_law) <= 1e-10 * f_law + 1e-13, (s, b, f[b], f_law)
       if f_law > 0:
         # the facet moved by exactly -delta, and the law holds with foam_md's own helper
         assert abs(x_i[b] - x) < 1e-12
-        assert abs(float(mw.single_contact_displacement(f[b], R)) - x) < 1e-12
-      e_law = f_law ** 2 / (8 * PI) * (np.log(8 * PI * R / f_law) - 4 / 3) if f_law > 0 else 0.
+        assert abs(float(physics.single_contact_displacement(f[b], R)) - x) < 1e-12
+      e_law = physics.self_energy(f_law, R)
       assert abs(float(sol.bubble_energy[s, bubble]) - e_law) <= 1e-9 * e_law + 1e-16
       # envelope theorem: the wall pushes the bubble up with force f, nothing sideways
       np.testing.assert_allclose(-np.asarray(grad[s, bubble]), [0., 0., f_law], rtol=0,
@@ -328,9 +246,9 @@ def test_buoyant_bubble_against_wall(shared_system):
         return float(net_force(R0.at[bubble, 2].set(h), bo)[bubble, 2])
       h = brentq(fz, WALL_RADII[b] - 0.3, WALL_RADII[b] + 0.05, xtol=1e-15, rtol=1e-15)
       f = 4 * PI / 3 * bo * WALL_RADII[b] ** 3
-      x = f / (4 * PI) * (5 / 6 + np.log(f / (8 * PI * WALL_RADII[b])))
+      x = physics.single_contact_displacement(f, WALL_RADII[b])
       assert abs((h - WALL_RADII[b]) - x) < 1e-11, (bo, b)
-      assert abs(lambert_single(h - WALL_RADII[b], WALL_RADII[b]) - f) < 1e-9 * f
+      assert abs(analytic.single_contact_force(h - WALL_RADII[b], WALL_RADII[b]) - f) < 1e-9 * f
 
 
 # ================================================================ two plates
@@ -342,18 +260,19 @@ PLATE_RADII = np.array([1.0, 0.955, 0.97, 1.02, 1.05])
 def two_opposite_contacts(d1, d2, R):
   """Forces of two contacts at 180 degrees on one bubble (overlaps d1, d2):
   x_self(f1) - G(180) f2 = -d1 and vice versa, with complementarity."""
-  G180 = 5 / (24 * PI)
+  G180 = physics.green(-1.)
   big = 0 if d1 >= d2 else 1
-  f_big = lambert_single(-max(d1, d2), R) if max(d1, d2) > 0 else 0.
+  f_big = analytic.single_contact_force(-max(d1, d2), R) if max(d1, d2) > 0 else 0.
   # the other facet recedes by G(180) f_big; it stays open while that exceeds its overlap
   if min(d1, d2) <= G180 * f_big:
     return (f_big, 0.) if big == 0 else (0., f_big)
-  # both closed: x_self(f) = x  <=>  f = lambert_single(x); a contraction (G(180) small)
+  # both closed: x_self(f) = x  <=>  f = single_contact_force(x); a contraction (G(180) small)
   f1 = f2 = f_big
   for _ in range(200):
-    f1, f2 = lambert_single(G180 * f2 - d1, R), lambert_single(G180 * f1 - d2, R)
-  assert abs(x_self_np(f1, R) - G180 * f2 + d1) < 1e-15
-  assert abs(x_self_np(f2, R) - G180 * f1 + d2) < 1e-15
+    f1, f2 = (analytic.single_contact_force(G180 * f2 - d1, R),
+              analytic.single_contact_force(G180 * f1 - d2, R))
+  assert abs(physics.single_contact_displacement(f1, R) - G180 * f2 + d1) < 1e-15
+  assert abs(physics.single_contact_displacement(f2, R) - G180 * f1 + d2) < 1e-15
   return f1, f2
 
 
@@ -378,10 +297,8 @@ def test_bubbles_between_two_plates():
     for b, Rb in enumerate(PLATE_RADII):
       d_low, d_up = Rb - (PLATE_H + z[s]), Rb - (PLATE_H - z[s])
       if z[s] == 0.:
-        x = PLATE_H - Rb
-        f_law = lambert_plates(x, Rb)
+        f_law, e_law, _ = analytic.two_plates(PLATE_H, Rb)
         assert abs(f_low[b] - f_law) < 1e-10 * f_law and abs(f_up[b] - f_law) < 1e-10 * f_law
-        e_law = f_law ** 2 / (4 * PI) * (np.log(8 * PI * Rb / f_law) - 0.5)
         assert abs(float(sol.bubble_energy[s, b]) - e_law) < 1e-9 * e_law
       ref = two_opposite_contacts(d_low, d_up, Rb)
       np.testing.assert_allclose([f_low[b], f_up[b]], ref, rtol=1e-9, atol=1e-15)
@@ -392,9 +309,6 @@ def test_bubbles_between_two_plates():
   # the back of a bubble recedes by G(180) f: a contact can open although the
   # sphere still overlaps the plate
   assert opened_with_overlap >= 1
-  # physics.md form for R = 1: x = h - 1
-  f1 = lambert_plates(PLATE_H - 1.)
-  assert abs(PLATE_H - 1 - f1 / (4 * PI) * np.log(f1 / (8 * PI))) < 1e-15
 
 
 def test_plates_energy_derivative_from_periodic_chain():
@@ -417,10 +331,9 @@ def test_plates_energy_derivative_from_periodic_chain():
   h = np.array([0.999, 0.99, 0.97, 0.95, 0.92, 0.9])
   for s, hs in enumerate(h):
     e, de_dh = run_one(hs)
-    f_law = lambert_plates(hs - 1.)
-    e_law = f_law ** 2 / (4 * PI) * (np.log(8 * PI / f_law) - 0.5)
+    f_law, e_law, de_dh_law = analytic.two_plates(hs)
     assert abs(float(e) - e_law) < 1e-10 * e_law
-    assert abs(float(de_dh) + 2 * f_law) < 1e-10 * f_law
+    assert abs(float(de_dh) - de_dh_law) < 1e-10 * f_law
 
 
 # ======================================================= two bubbles in a cage
@@ -444,12 +357,6 @@ def _pair(r):
                                      PARK[2:]]))
 
 
-def cage_reference(r0):
-  """f(r - 1) = 2 k_p (r - r0) with the single-contact Lambert W law."""
-  return brentq(lambda r: lambert_single(r - 1.) - 2 * K_P * (r - r0), r0 + 1e-12,
-                1. - 1e-15, xtol=1e-15, rtol=1e-15)
-
-
 def test_two_bubbles_in_cage(pair_system):
   grad = pair_system['total_grad']
   published = {0.5: 0.8476162, 0.9: 0.9580289, 0.99: 0.9947104}
@@ -457,7 +364,7 @@ def test_two_bubbles_in_cage(pair_system):
     # equilibrium of the foam_md energy + cage: net force on bubble 1 along x
     r = brentq(lambda r: float(grad(_pair(r), r0)[1, 0]), r0 + 1e-9, 1. - 1e-12,
                xtol=1e-15, rtol=1e-15)
-    r_ref = cage_reference(r0)
+    r_ref = analytic.morse_witten_cage(r0, K_P).position
     assert abs(r - r_ref) < 1e-8, (r0, r, r_ref)
     if r0 in published:
       assert abs(r - published[r0]) < 6e-8, (r0, r)
@@ -510,7 +417,7 @@ def fcc_sweep():
 def test_fcc_energy_and_pressure(fcc_sweep, phi):
   sol, e, de_ds, g, volume = fcc_sweep(phi)
   assert_good(sol)
-  f_ref, e_ref, p_ref = fcc_analytic(phi)
+  f_ref, e_ref, p_ref = analytic.fcc(phi)
   if phi == 0.2:   # physics.md item 4, and the hand-checked float64 values
     assert abs(f_ref - 0.1297936) < 5e-8 and abs(e_ref - 0.0157911) < 5e-8
     assert abs(f_ref - 0.12979359060999) < 1e-13 and abs(e_ref - 0.0157911486529) < 1e-13
@@ -539,7 +446,7 @@ def test_fcc_validity_limit(fcc_sweep):
   for phi in (0.16, 0.155):
     sol, *_ = fcc_sweep(phi)
     assert_good(sol)
-    assert abs(float(np.max(sol.force)) - fcc_analytic(phi)[0]) < 1e-9
+    assert abs(float(np.max(sol.force)) - analytic.fcc(phi).force) < 1e-9
   for phi in (0.15, 0.14, 0.1):
     sol, e, de_ds, g, _ = fcc_sweep(phi)
     assert not bool(sol.valid), phi
@@ -558,21 +465,17 @@ def test_hcp_differs_from_fcc():
   energy_fn, solve_fn = mw.morse_witten(periodic.displacement, radii)
   sol, e, _ = analysis(energy_fn, solve_fn, gradient=False)(jnp.asarray(R))
   assert_good(sol)
-  # reference: two kinds of contact (6 in the basal plane, 6 out of it)
-  d = structures.nn_distance(phi)
-  v = structures.hcp_cluster(spacing=d).positions[1:] / d
-  inplane = np.abs(v[:, 2]) < 1e-9
+  # reference: two kinds of contact (6 in the basal plane, 6 out of it), whose
+  # forces solve all 12 contact equations of a bubble
+  ref = analytic.hcp(phi)
+  inplane = np.abs(ref.directions[:, 2]) < 1e-9
   assert inplane.sum() == 6
-  Gm = green_np(v @ v.T)
-  np.fill_diagonal(Gm, 0.)
-  A = np.stack([Gm[:, inplane].sum(1), Gm[:, ~inplane].sum(1)], 1)
-  a_in, a_out = A[np.flatnonzero(inplane)[0]], A[np.flatnonzero(~inplane)[0]]
-  assert np.allclose(A[inplane], a_in, atol=1e-15) and np.allclose(A[~inplane], a_out, atol=1e-15)
-  x = d / 2 - 1
-  f_in, f_out = fsolve(lambda p: [x_self_np(p[0]) - a_in @ p - x, x_self_np(p[1]) - a_out @ p - x],
-                       [0.13, 0.13], xtol=1e-15)
-  f12 = np.where(inplane, f_in, f_out)
-  e_ref = np.sum(f12 ** 2 / (8 * PI) * (np.log(8 * PI / f12) - 4 / 3)) + 0.5 * f12 @ Gm @ f12
+  coupling = physics.green(ref.directions @ ref.directions.T)
+  np.fill_diagonal(coupling, 0.)
+  np.testing.assert_allclose(physics.single_contact_displacement(ref.force) - coupling @ ref.force,
+                             structures.nn_distance(phi) / 2 - 1, rtol=0, atol=1e-15)
+  f_in, f_out = ref.force[inplane][0], ref.force[~inplane][0]
+  e_ref = ref.energy
   np.testing.assert_allclose(np.asarray(sol.bubble_energy), e_ref, rtol=1e-9)
   assert abs(float(e) / len(R) - e_ref) < 1e-9 * e_ref
   # each bubble pair's contact is in-plane or not: compare both kinds of force
@@ -584,7 +487,7 @@ def test_hcp_differs_from_fcc():
   np.testing.assert_allclose(force[carrying & basal], f_in, rtol=1e-9)
   np.testing.assert_allclose(force[carrying & ~basal], f_out, rtol=1e-9)
   # hcp is measurably different from fcc at the same spacing
-  e_fcc = fcc_analytic(phi)[1]
+  e_fcc = analytic.fcc(phi).energy
   assert (e_fcc - e_ref) / e_fcc > 1e-3
 
 
@@ -592,25 +495,6 @@ def test_hcp_differs_from_fcc():
 X_WALL = -0.05
 CAPILLARY = [Wall((1., 0., 0.), -(1 + X_WALL)), Wall((-1., 0., 0.), -(1 + X_WALL)),
              Wall((0., 1., 0.), -(1 + X_WALL)), Wall((0., -1., 0.), -(1 + X_WALL))]
-G90, G180 = -1 / (8 * PI), 5 / (24 * PI)
-
-
-def capillary_reference(x_a, x_w=X_WALL):
-  """Forces (f_wall, f_axial) of the bubble train (physics.md 6) with complementarity,
-  by nested scalar root finding; also the spacing x_a above which the axial
-  contact opens."""
-  def f_wall(fa):
-    return brentq(lambda fw: x_self_np(fw) - (2 * G90 + G180) * fw - 2 * G90 * fa - x_w,
-                  1e-12, 2., xtol=1e-17, rtol=1e-15)
-
-  def axial_gap(fa):
-    return x_self_np(fa) - 4 * G90 * f_wall(fa) - G180 * fa - x_a
-  fw0 = f_wall(0.)
-  x_close = -4 * G90 * fw0   # the walls bulge the axial facet out by f_w / 2pi
-  if x_a >= x_close:
-    return fw0, 0., x_close
-  fa = brentq(axial_gap, 1e-300, 0.6, xtol=1e-17, rtol=1e-15)
-  return f_wall(fa), fa, x_close
 
 
 @pytest.fixture(scope='module')
@@ -649,7 +533,7 @@ def test_square_capillary(capillary):
     assert len(f_wall) == 16 and len(f_axial) == 4   # 4 pairs along the periodic train
     np.testing.assert_allclose(f_wall, published[x_a][0], rtol=0, atol=5e-6)
     np.testing.assert_allclose(f_axial, published[x_a][1], rtol=0, atol=5e-6)
-    fw, fa, _ = capillary_reference(x_a)
+    fw, fa, _ = analytic.square_capillary(x_a)
     np.testing.assert_allclose(f_wall, fw, rtol=1e-9)
     np.testing.assert_allclose(f_axial, fa, rtol=1e-9)
   # x_a = +0.01: the spheres do not touch, yet the axial contact carries force
@@ -660,14 +544,14 @@ def test_square_capillary(capillary):
 
 def test_capillary_contacts_open_and_close(capillary):
   run = capillary
-  x_close = capillary_reference(0.)[2]
+  x_close = analytic.square_capillary(0.).closing_spacing
   assert 0.024 < x_close < 0.025
   sweep = [-0.02, 0., 0.01, 0.02, x_close - 1e-4, x_close + 1e-4, 0.03, 0.045]
   cold = {}
   for x_a in sweep:
     sol = run(x_a, jnp.zeros(22))
     assert_good(sol)
-    fw, fa, _ = capillary_reference(x_a)
+    fw, fa, _ = analytic.square_capillary(x_a)
     f_wall, f_axial = _capillary_forces(sol)
     np.testing.assert_allclose(f_wall, fw, rtol=1e-9)
     np.testing.assert_allclose(f_axial, fa, rtol=1e-9, atol=1e-14)
@@ -708,14 +592,14 @@ def test_contact_beyond_candidate_margin_is_not_silently_dropped():
     R = jnp.zeros((n, 3)).at[:, 2].set(L * jnp.arange(n))
     return solve_fn(R, box=jnp.diag(jnp.array([30., 30., n * L])))
 
-  x_close = capillary_reference(0., x_w)[2]
+  x_close = analytic.square_capillary(0., x_w).closing_spacing
   assert 0.063 < x_close < 0.064
   # controls: well inside the margin, and open beyond the closing spacing
   assert bool(run(0.03).valid) and bool(run(0.065).valid)
   wrong = []
   for x_a in (0.03, 0.044, 0.051, 0.055, 0.06, 0.065):
     sol = run(x_a)
-    fw, fa, _ = capillary_reference(x_a, x_w)
+    fw, fa, _ = analytic.square_capillary(x_a, x_w)
     f_wall, f_axial = _capillary_forces(sol)
     if not bool(sol.valid):
       continue   # flagged: acceptable

@@ -10,11 +10,8 @@ import pytest
 from matplotlib.image import imread
 
 from foam_md import plots, render
+from foam_md.physics import single_contact_displacement
 from foam_md.errors import FoamInputError
-
-
-def single_contact_x(f):
-  return f / (4 * np.pi) * (5 / 6 + np.log(f / (8 * np.pi)))
 
 
 @pytest.fixture
@@ -22,7 +19,7 @@ def run_dir(tmp_path):
   """A run: one bubble buoyed against the lid z = 0, and a free bubble pressed
   up against a fixed one, with history and a three-frame trajectory."""
   f = 0.3
-  x = single_contact_x(f)
+  x = single_contact_displacement(f)
   positions = np.array([[0, 0, -(1 + x)], [3, 0, -3.5], [3, 0, -3.5 + 2 * (1 + x)]])
   results = {
       'model': 'morse_witten', 'n_bubbles': 3, 'positions': positions.tolist(),

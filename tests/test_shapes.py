@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from foam_md import shapes
+from foam_md import analytic, physics, shapes
 from foam_md.errors import FoamInputError
 
 FCC = np.array([[1, 1, 0], [1, -1, 0], [-1, 1, 0], [-1, -1, 0], [1, 0, 1], [1, 0, -1],
@@ -20,11 +20,6 @@ CENTRE = np.array([0.3, -1.2, 2.0])
 FORCES = (0.1, 0.3, 0.5)
 
 
-def single_contact_x(f, radius=1.0):
-  """Analytic facet displacement of one contact balanced by a body force."""
-  return f / (4 * np.pi) * (5 / 6 + np.log(f / (8 * np.pi * radius)))
-
-
 def star_orientation(mesh, origin):
   """a . (b x c) of every face seen from origin: all > 0 for a star-shaped mesh."""
   tri = mesh.vertices[mesh.faces] - origin
@@ -35,24 +30,19 @@ def facet_vertices(mesh, info, c):
   return mesh.vertices[np.unique(mesh.faces[info['face_facet'] == c])]
 
 
-def test_green_matches_physics_reference():
-  angles = np.radians([60, 90, 120, 180])
-  expected = [-0.0376815, -1 / (8 * np.pi), 0.0018164, 5 / (24 * np.pi)]
-  np.testing.assert_allclose(shapes.green(np.cos(angles)), expected, atol=1e-7)
-  assert np.isfinite(shapes.green(1.0))
-
-
 def test_facet_displacements_match_analytic_cases():
+  # (the Lambert W laws of foam_md.analytic invert the displacements)
   for f in FORCES:
-    np.testing.assert_allclose(shapes.facet_displacements(1.0, [[0, 0, 1]], [f]), [single_contact_x(f)])
+    single = shapes.facet_displacements(1.0, [[0, 0, 1]], [f])
+    np.testing.assert_allclose(analytic.single_contact_force(single), [f], rtol=1e-12)
     plates = shapes.facet_displacements(1.0, CONTACTS['plates'], [f, f])
-    np.testing.assert_allclose(plates, f / (4 * np.pi) * np.log(f / (8 * np.pi)), rtol=1e-12)
+    np.testing.assert_allclose(analytic.two_plates(1 + plates).force, f, rtol=1e-12)
     s = -0.1567232
-    fcc = f / (24 * np.pi) * (5 + 6 * np.log(f / (8 * np.pi))) - s * f
+    fcc = physics.single_contact_displacement(f) - s * f
     np.testing.assert_allclose(shapes.facet_displacements(1.0, FCC, np.full(12, f)), fcc, atol=1e-7)
   # A contact without force adds nothing, to itself or the others.
   np.testing.assert_allclose(shapes.facet_displacements(1.0, CONTACTS['plates'], [0.3, 0.0])[0],
-                             single_contact_x(0.3))
+                             physics.single_contact_displacement(0.3))
 
 
 @pytest.mark.parametrize('case', CONTACTS)
@@ -90,7 +80,7 @@ def test_facets_are_flat_at_their_displacement(case, f):
 @pytest.mark.parametrize('f', FORCES)
 def test_facets_of_a_pressed_pair_coincide(f):
   # Two identical bubbles pressed with force f: x_i = x_j = x, delta = -2x.
-  x = single_contact_x(f)
+  x = physics.single_contact_displacement(f)
   up = np.array([0, 0, 1.0])
   lower, lower_info = shapes.bubble_mesh(-(1 + x) * up, 1.0, [up], [f], [x])
   upper, upper_info = shapes.bubble_mesh((1 + x) * up, 1.0, [-up], [f], [x])
@@ -105,7 +95,7 @@ def test_facets_of_a_pressed_pair_coincide(f):
 
 def test_facets_of_unequal_bubbles_coincide():
   radii, f = (1.0, 1.4), 0.3
-  x_i, x_j = (single_contact_x(f, r) for r in radii)
+  x_i, x_j = (physics.single_contact_displacement(f, r) for r in radii)
   distance = sum(radii) + x_i + x_j  # closure x_i + x_j = -delta
   n = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
   small, small_info = shapes.bubble_mesh(CENTRE, radii[0], [n], [f])
@@ -136,7 +126,7 @@ def test_zero_force_contacts_are_ignored():
 
 def pair_results(model='morse_witten'):
   f = 0.3
-  x = single_contact_x(f)
+  x = physics.single_contact_displacement(f)
   return {
       'model': model, 'n_bubbles': 3,
       'positions': [[0, 0, -(1 + x)], [4, 0, -(1 + x)], [4, 0, 1 + x]],

@@ -12,23 +12,11 @@ import jax
 import jax.numpy as jnp
 from hypothesis import HealthCheck, given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
-from scipy.optimize import brentq
-from scipy.special import lambertw
 
-from foam_md import durian, morse_witten as mw, space, structures
+from foam_md import analytic, durian, morse_witten as mw, physics, space, structures
 
-PI = np.pi
 FREE = space.free_space()
 FLAGS = ('at_limit', 'negative_curvature', 'overflow', 'edge_force')
-
-
-def lambert_single(x, R=1.):
-  """physics.md result 1: f with (f/4pi)(5/6 + ln(f/8piR)) = x."""
-  return np.real(4 * PI * x / lambertw(np.exp(5 / 6) * x / (2 * R), -1))
-
-
-def x_self(f, R):
-  return f / (24 * PI) * (5 + 6 * np.log(f / (8 * PI * R)))
 
 
 def analysis(energy_fn, solve_fn):
@@ -89,7 +77,7 @@ def test_force_vanishes_continuously(pair_run):
     assert_all_finite(sol, e, g)
     assert bool(sol.valid), (delta, {k: bool(getattr(sol, k)) for k in FLAGS})
     f = float(sol.force[0])
-    f_law = lambert_single(-delta / 2) if delta > 0 else 0.
+    f_law = analytic.single_contact_force(-delta / 2) if delta > 0 else 0.
     # the solver guarantees |x_i + x_j + delta| <= 1e-12, i.e. |df| <~ 1e-13
     assert abs(f - f_law) <= 1e-9 * f_law + 1e-12, (delta, f, f_law)
     # the gradient is the contact force along the centre line, equal and opposite
@@ -103,7 +91,7 @@ def test_force_vanishes_continuously(pair_run):
   assert forces[positive][-1] < 1e-12 and np.all(forces[~positive] == 0.)
   # where the residual tolerance is negligible the law holds to 1e-9 relative
   big = deltas >= 1e-2
-  np.testing.assert_allclose(forces[big], [lambert_single(-d / 2) for d in deltas[big]],
+  np.testing.assert_allclose(forces[big], analytic.single_contact_force(-deltas[big] / 2),
                              rtol=1e-9)
 
 
@@ -113,7 +101,7 @@ def test_nearly_coincident_bubbles(pair_run):
     assert_all_finite(sol, e, g)
     assert not bool(sol.valid) and bool(sol.at_limit), d
     assert_flags_consistent(sol)
-    assert 0. < float(sol.force[0]) <= mw.CONVEXITY_LIMIT
+    assert 0. < float(sol.force[0]) <= physics.CONVEXITY_LIMIT
 
 
 # --------------------------------------------------------- radius ratios
@@ -140,12 +128,6 @@ def ratio_positions(delta):
   return jnp.asarray(R)
 
 
-def unequal_pair_force(delta, R1, R2):
-  """x_self(f; R1) + x_self(f; R2) = -delta (one contact each, body forces balance)."""
-  return brentq(lambda f: x_self(f, R1) + x_self(f, R2) + delta, 1e-300, 3.5, xtol=1e-16,
-                rtol=1e-15)
-
-
 def test_radius_ratio_ten(ratio_run):
   for delta in (1e-6, 1e-3, 0.01, 0.05, 0.2, 0.4):
     sol, e, g = ratio_run(ratio_positions(delta))
@@ -156,7 +138,7 @@ def test_radius_ratio_ten(ratio_run):
     pairs = list(zip(np.asarray(con.i)[m], np.asarray(con.j)[m]))
     assert pairs == [(0, 1), (2, 3)]
     f = np.asarray(sol.force)[m]
-    f_ref = unequal_pair_force(delta, 1., 10.)
+    f_ref = analytic.pair_force(delta, 1., 10.)
     np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-12)
     # 1:10 and 10:1 give the same state
     E = np.asarray(sol.bubble_energy)
@@ -165,7 +147,8 @@ def test_radius_ratio_ten(ratio_run):
     c = np.flatnonzero(m)[0]
     x_small, x_big = float(sol.x_i[c]), float(sol.x_j[c])
     assert x_big < x_small < 0 and abs(x_small + x_big + delta) < 1e-12
-    assert abs(x_small - x_self(f_ref, 1.)) < 1e-9 and abs(x_big - x_self(f_ref, 10.)) < 1e-9
+    assert abs(x_small - physics.single_contact_displacement(f_ref, 1.)) < 1e-9
+    assert abs(x_big - physics.single_contact_displacement(f_ref, 10.)) < 1e-9
   # overlaps that the small bubble cannot take: flagged, still finite
   for delta in (1.5, 3., 8.):
     sol, e, g = ratio_run(ratio_positions(delta))
@@ -183,27 +166,19 @@ def test_scale_covariance_on_a_wall(ratio_run):
     R[on_floor] = [[100. * b, 0., r * (1 - delta1)] for b, r in enumerate(radii)]
     sol, e, g = ratio_run(jnp.asarray(R))
     assert_all_finite(sol, e, g)
-    f1 = lambert_single(-delta1)
+    f1 = analytic.single_contact_force(-delta1)
     m = np.asarray(sol.contacts.mask)
     assert np.array_equal(np.asarray(sol.contacts.i)[m], [0, 1, 4])
     force = np.asarray(sol.force)[m][[2, 0, 1]]
     # (every bubble is as deformed as a unit bubble with force f1 < 0.7)
     np.testing.assert_allclose(force, radii * f1, rtol=1e-9)
-    e1 = f1 ** 2 / (8 * PI) * (np.log(8 * PI / f1) - 4 / 3)
-    np.testing.assert_allclose(np.asarray(sol.bubble_energy)[on_floor], radii ** 2 * e1,
+    np.testing.assert_allclose(np.asarray(sol.bubble_energy)[on_floor],
+                               radii ** 2 * physics.self_energy(f1),
                                rtol=1e-9)
     assert bool(sol.valid), (delta1, {k: bool(getattr(sol, k)) for k in FLAGS})
 
 
 # --------------------------------------------------------------- float32
-def _fcc_analytic_energy(phi):
-  G = lambda c: -(0.5 + 4 / 3 * c + c * np.log((1 - c) / 2)) / (4 * PI)
-  S = 4 * G(0.5) + 2 * G(0.) + 4 * G(-0.5) + 5 / (24 * PI)
-  x = structures.nn_distance(phi) / 2 - 1
-  f = brentq(lambda f: x_self(f, 1.) - S * f - x, 1e-9, 0.56, xtol=1e-16, rtol=1e-15)
-  return f, 12 * f ** 2 / (8 * PI) * (np.log(8 * PI / f) - 4 / 3) + 6 * S * f ** 2
-
-
 def _float32_run(displacement, radii, R):
   """Factory, trace and run with x64 switched off. x64 is on for the session
   and foam_md casts radii with dtype=float (float64 under x64), so float32
@@ -224,7 +199,7 @@ def test_float32_fcc_crystal():
   assert np.isfinite(float(e)) and np.all(np.isfinite(g))
   assert np.all(np.isfinite(sol.force)) and np.all(np.isfinite(sol.bubble_energy))
   assert bool(sol.valid) and float(sol.max_residual) <= 1e-5
-  f_ref, e_ref = _fcc_analytic_energy(0.2)
+  f_ref, e_ref, _ = analytic.fcc(0.2)
   assert abs(e_ref - 0.0157911486529) < 1e-12   # float64 value of physics.md item 4
   assert abs(float(e) / len(R) - e_ref) < 1e-4 * e_ref
   np.testing.assert_allclose(sol.bubble_energy, e_ref, rtol=1e-4)
@@ -241,11 +216,11 @@ def test_float32_open_candidate_contact():
   # candidate margin, so that contact is a candidate with zero force
   R = np.array([[0., 0., 0.], [1.95, 0., 0.], [-2.05, 0., 0.]])
   sol, e, g = _float32_run(FREE.displacement, np.ones(3), R)
-  f_ref = lambert_single(-0.025)
+  f_ref = analytic.single_contact_force(-0.025)
   assert_all_finite(sol, e, g)
   np.testing.assert_allclose(sol.force[sol.contacts.mask], [f_ref, 0.], rtol=1e-4, atol=1e-6)
   assert bool(sol.valid), {k: bool(getattr(sol, k)) for k in ('converged',) + FLAGS}
-  assert abs(float(e) - f_ref ** 2 / (4 * PI) * (np.log(8 * PI / f_ref) - 4 / 3)) < 1e-4 * float(e)
+  assert abs(float(e) - 2 * physics.self_energy(f_ref)) < 1e-4 * float(e)
 
 
 # ---------------------------------------------------- random configurations
@@ -271,12 +246,10 @@ def reference_gap(R, force_matrix):
   for b in range(n):
     own = np.flatnonzero((i == b) | (j == b))
     v = u[own] * np.where(i[own] == b, 1., -1.)[:, None]
-    c = np.clip(v @ v.T, -1, 1)
-    G = -(0.5 + 4 / 3 * c + c * np.log(np.maximum(1 - c, 1e-300) / 2)) / (4 * PI)
+    G = physics.green(v @ v.T)
     np.fill_diagonal(G, 0.)
     fb = f[own]
-    fs = np.where(fb > 0, fb, 1.)
-    xb = np.where(fb > 0, fb / (24 * PI) * (5 + 6 * np.log(fs / (8 * PI))), 0.) - G @ fb
+    xb = physics.single_contact_displacement(fb) - G @ fb
     x[np.where(i[own] == b, own, own + len(i))] = xb
   return x[:len(i)] + x[len(i):] + 2. - d, f
 
@@ -304,7 +277,7 @@ def test_random_configurations(random_run, jitter, spacing, perm):
   assert_all_finite(sol, e, g)
   assert_flags_consistent(sol)
   force = np.asarray(sol.force)
-  assert np.all(force >= 0) and np.all(force <= mw.CONVEXITY_LIMIT)
+  assert np.all(force >= 0) and np.all(force <= physics.CONVEXITY_LIMIT)
   assert np.max(np.abs(np.asarray(g).sum(0))) <= 1e-9 * max(1., np.max(np.abs(g)))
   if bool(sol.valid):
     assert float(sol.max_residual) <= 1e-12

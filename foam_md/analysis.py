@@ -1,0 +1,97 @@
+"""Results analysis: contacts, energies, pressure and validity of a state.
+
+:func:`analyse` turns a scene's evaluation at positions ``R`` (energies,
+forces and the model's contact report) into an :class:`Analysis`, whose
+:meth:`Analysis.to_json` is the per-state part of ``results.json``. It knows
+nothing of a particular model: the report gives the contacts ``[c]``, their
+forces, per-contact extra fields (Morse-Witten facet displacements), extra
+results (per-bubble energies, solver statistics) and its validity.
+"""
+from dataclasses import dataclass, field
+from typing import NamedTuple, Optional
+
+import numpy as np
+
+from foam_md import structures
+
+
+class Evaluation(NamedTuple):
+  """A scene evaluated at one configuration (numpy): ``contact_energy``,
+  ``external_energy`` (gamma R0^2), net ``forces`` ``[n, 3]`` (fixed bubbles'
+  rows zeroed) and the model's contact ``report``."""
+  contact_energy: np.ndarray
+  external_energy: np.ndarray
+  forces: np.ndarray
+  report: object
+
+
+@dataclass(frozen=True)
+class Analysis:
+  """Contacts, energies, pressure and validity of one state.
+
+  Attributes:
+    valid: the state is a solution of the model (always for Durian);
+      validity_reason: one line why not; invalid_bubbles: the bubbles concerned.
+    contacts: one dict per force-carrying contact: ``i``, ``j`` or ``wall``,
+      ``force``, ``overlap``, ``distance``, ``direction`` and the model's fields.
+    outside_accurate_range: indices into ``contacts`` of forces above the
+      model's ``force_threshold``.
+    energy: ``{'total', 'contacts', 'external'}`` (gamma R0^2).
+    pressure: contact virial ``sum_c f_c d_c / 3V`` of the bubble pairs
+      (gamma / R0; None in free space); liquid_fraction (None in free space).
+    extra: the model's own results (Morse-Witten: ``bubble_energies``, ``solver``).
+  """
+  valid: bool
+  validity_reason: Optional[str]
+  invalid_bubbles: list
+  contacts: list
+  outside_accurate_range: list
+  energy: dict
+  pressure: Optional[float]
+  liquid_fraction: Optional[float]
+  extra: dict = field(default_factory=dict)
+
+  def to_json(self) -> dict:
+    out = {'valid': self.valid, 'validity_reason': self.validity_reason,
+           'invalid_bubbles': self.invalid_bubbles}
+    out.update(self.extra)
+    out.update(contacts=self.contacts, outside_accurate_range=self.outside_accurate_range,
+               energy=self.energy, pressure=self.pressure, liquid_fraction=self.liquid_fraction)
+    return out
+
+
+def contact_records(report) -> list:
+  """One dict per contact of ``report`` that carries force."""
+  con, force = report.contacts, report.force
+  records = []
+  for c in np.flatnonzero(con.mask & (force > 0)):
+    rec = {'i': int(con.i[c])}
+    if con.wall[c] >= 0:
+      rec['wall'] = int(con.wall[c])
+    else:
+      rec['j'] = int(con.j[c])
+    rec.update(force=float(force[c]), overlap=float(con.overlap[c]),
+               distance=float(con.distance[c]), direction=con.direction[c].tolist())
+    rec.update(report.contact_fields(c))
+    records.append(rec)
+  return records
+
+
+def analyse(evaluation: Evaluation, radii, space, force_threshold: float) -> Analysis:
+  """The :class:`Analysis` of an evaluation of bubbles with ``radii`` ``[n]``
+  in ``space`` (:class:`foam_md.space.Space`)."""
+  report = evaluation.report
+  valid, reason, bubbles = report.validity(radii)
+  records = contact_records(report)
+  e_contacts, e_external = float(evaluation.contact_energy), float(evaluation.external_energy)
+  pressure = liquid_fraction = None
+  if space.periodic:
+    con, force = report.contacts, report.force
+    pair = (con.wall < 0) & con.mask & (force > 0)
+    pressure = float(np.sum(force[pair] * con.distance[pair]) / (3. * space.volume))
+    liquid_fraction = float(structures.liquid_fraction(radii, space.box))
+  return Analysis(bool(valid), reason, bubbles, records,
+                  [m for m, r in enumerate(records) if r['force'] > force_threshold],
+                  {'total': e_contacts + e_external, 'contacts': e_contacts,
+                   'external': e_external},
+                  pressure, liquid_fraction, report.extra())

@@ -1,0 +1,183 @@
+"""Bubble-bubble interaction models: parameters that build their interaction.
+
+A model is a :class:`~foam_md.schema.Params` struct (the Python API object,
+the ``[model]`` table of a config, and what ``results.json`` records) with
+
+- ``interaction_range(radii)``: the largest centre distance at which two
+  bubbles can interact (the neighbour-list cutoff and the box check);
+- ``default_dt``: the FIRE / overdamped time step that suits its contacts;
+- ``force_threshold``: contacts above it are reported as outside the
+  model's accurate range;
+- ``build(space, radii, walls, neighbors, free) -> ModelParts``.
+
+:class:`Durian` and :class:`MorseWitten` are the two shipped models; a user's
+own model (see ``tests/test_protocol.py``, Hertzian spheres) plugs in the
+same way, and nothing outside a model dispatches on its name.
+"""
+from dataclasses import dataclass
+from typing import Annotated, Callable, Optional
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+from jax_md import dataclasses
+from msgspec import Meta
+
+from foam_md import contacts as contacts_lib
+from foam_md import durian as durian_lib
+from foam_md import morse_witten as mw_lib
+from foam_md import physics
+from foam_md.interaction import Interaction, stateless
+from foam_md.neighbors import ListKeeper, NeighborPolicy
+from foam_md.schema import Params
+
+
+@dataclass(frozen=True)
+class ModelParts:
+  """What a model builds for a scene.
+
+  Attributes:
+    neighbor_fn: the jax-md neighbour list the contacts come from (None: all pairs).
+    energy: the complete contact energy (the analysis's and ASE's).
+    evaluate: ``evaluate(R, neighbor=None, **kwargs) -> (energy, dE/dR [n, 3],
+      report)`` in one pass, traced; the report has ``contacts``, ``force``
+      ``[c]`` and the methods ``contact_fields(c)``, ``extra()`` and
+      ``validity(radii)`` (see :class:`foam_md.durian.ContactForces`).
+    minimised: the energy a minimiser moves the bubbles on (the same
+      energy, or one that leaves out constant terms), and
+      minimised_neighbor_fn: its neighbour list.
+    range_limited: states can leave the model's range of validity (a run
+      then checks the report's validity after each chunk).
+  """
+  neighbor_fn: Optional[object]
+  energy: Interaction
+  evaluate: Callable
+  minimised: Interaction
+  minimised_neighbor_fn: Optional[object]
+  range_limited: bool = False
+
+
+def value_and_grad_report(energy_fn: Callable, report_fn: Callable) -> Callable:
+  """``evaluate`` of :class:`ModelParts` for a plain energy and a report."""
+  value_and_grad = jax.value_and_grad(energy_fn)
+
+  def evaluate(R, neighbor=None, **kwargs):
+    energy, grad = value_and_grad(R, neighbor, **kwargs)
+    return energy, grad, report_fn(R, neighbor, **kwargs)
+  return evaluate
+
+
+@dataclasses.dataclass
+class FixedPairEnergy:
+  """State of a Durian minimiser that leaves out the pairs of two fixed
+  bubbles: their (constant) energy, added back to every evaluation."""
+  energy: jnp.ndarray
+
+  @property
+  def overflow(self):
+    return jnp.zeros((), bool)
+
+  @property
+  def capacity(self):
+    return None
+
+
+class Durian(Params, tag='durian', tag_field='name', kw_only=True):
+  """Durian's soft spheres: energy ``(k/alpha) delta^alpha`` per contact.
+
+  Attributes:
+    k: spring constant k_D (default gamma/2); alpha: exponent (2: harmonic,
+      5/2: Hertz-like).
+    force_threshold: contacts above this force are reported as outside the
+      accurate range.
+  """
+  k: Annotated[float, Meta(gt=0)] = 0.5
+  alpha: Annotated[float, Meta(gt=1)] = 2.0
+  force_threshold: Annotated[float, Meta(gt=0)] = physics.ACCURATE_FORCE
+  default_dt = 0.1
+
+  def interaction_range(self, radii) -> float:
+    return 2. * float(np.max(radii))
+
+  def build(self, space, radii, walls, neighbors: Optional[NeighborPolicy], free) -> ModelParts:
+    radii = jnp.asarray(radii, dtype=float)
+    n = radii.shape[0]
+
+    def contact_energy(fixed=None):
+      """``(neighbor_fn, energy_fn(R, neighbor=None, **kw))``."""
+      if neighbors is None:
+        energy_fn = durian_lib.durian(space.displacement, radii, self.k, self.alpha, walls,
+                                      fixed=fixed)
+        return None, lambda R, neighbor=None, **kw: energy_fn(R, **kw)
+      return durian_lib.durian_neighbor_list(space.displacement, neighbors.box, radii, self.k,
+                                             self.alpha, walls, fixed=fixed, **neighbors.kwargs)
+    neighbor_fn, energy_fn = contact_energy()
+    ij = contacts_lib.all_pairs(n)
+
+    def report(R, neighbor=None, **kwargs):
+      i, j = contacts_lib.neighbor_pairs(neighbor) if neighbor is not None else ij
+      return durian_lib.contact_forces(space.displacement, R, radii, i, j, walls, self.k,
+                                       self.alpha, **kwargs)
+    energy = stateless(energy_fn, uses_neighbor=True)
+    evaluate = value_and_grad_report(energy_fn, report)
+    if np.all(free):
+      return ModelParts(neighbor_fn, energy, evaluate, energy, neighbor_fn)
+    # the minimiser leaves out the pairs of two fixed bubbles, whose energy
+    # is a constant of the run, measured when its state is made
+    moving_neighbor_fn, moving_fn = contact_energy(fixed=~np.asarray(free))
+    full, moving = jax.jit(energy_fn), jax.jit(moving_fn)
+    lists = ListKeeper(neighbor_fn) if neighbor_fn is not None else None
+
+    def init(R, neighbor=None, capacity=None):
+      R = jnp.asarray(R)
+      constant = full(R, lists.at(R) if lists else None) - moving(R, neighbor)
+      return FixedPairEnergy(constant)
+
+    def apply(R, state, neighbor=None, **kwargs):
+      return moving_fn(R, neighbor, **kwargs) + state.energy, state
+    return ModelParts(neighbor_fn, energy, evaluate, Interaction(init, apply), moving_neighbor_fn)
+
+
+class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):
+  """Morse-Witten bubbles: weakly deformed, many-body contacts.
+
+  Attributes:
+    margin: candidate margin (gap below ``margin (R_i + R_j)/2``); at forces
+      ~0.6 bulging bubbles touch across gaps of ~0.1.
+    tol: contact residual tolerance (default ``precision.solve_tol``).
+    max_iterations: Newton iteration bound.
+    force_threshold: contacts above this force are reported as outside the
+      accurate range.
+    step_tol: solve tolerance of a minimiser's steps, relative to the
+      largest net force of the last step (0: every step to ``tol``).
+  """
+  margin: Annotated[float, Meta(ge=0)] = 0.2
+  tol: Optional[Annotated[float, Meta(gt=0)]] = None
+  max_iterations: Annotated[int, Meta(gt=0)] = 50
+  force_threshold: Annotated[float, Meta(gt=0)] = physics.ACCURATE_FORCE
+  step_tol: Annotated[float, Meta(ge=0)] = 1e-3
+  # Morse-Witten contacts are 2-7 times stiffer than Durian springs (k_D =
+  # 1/2) at forces 0.01-0.6, so dt_max = 4 dt = 0.4 lets FIRE overshoot into
+  # states without a Morse-Witten solution
+  default_dt = 0.05
+
+  def interaction_range(self, radii) -> float:
+    return (2. + self.margin) * float(np.max(radii))
+
+  def build(self, space, radii, walls, neighbors: Optional[NeighborPolicy], free) -> ModelParts:
+    fns = mw_lib.morse_witten_functions(
+        space.displacement, radii, walls, self.margin, neighbor=neighbors is not None,
+        tol=self.tol, max_iterations=self.max_iterations, step_tol=self.step_tol)
+    neighbor_fn = None
+    if neighbors is not None:
+      neighbor_fn = neighbors.neighbor_fn(space, self.interaction_range(radii))
+    energy = stateless(fns.energy_fn, uses_neighbor=True)
+
+    def evaluate(R, neighbor=None, **kwargs):
+      sol = fns.solve_fn(R, neighbor, **kwargs)
+      energy, grad = jax.value_and_grad(fns.energy_at)(R, neighbor, sol, **kwargs)
+      return energy, grad, sol
+    # a fixed bubble's contacts shape its free neighbours through G: the
+    # minimiser keeps every contact
+    return ModelParts(neighbor_fn, energy, evaluate, fns.interaction, neighbor_fn,
+                      range_limited=True)

@@ -1,0 +1,323 @@
+"""Morse-Witten energies: the coupled contact solve as jax-md style factories.
+
+:func:`morse_witten_functions` builds, for a space, radii, walls and a pair
+source (all pairs or a jax-md neighbour list),
+
+- ``solve_fn(R, neighbor=None, f_init=None, **kwargs) -> Solution``: every
+  contact force, facet displacement and validity flag;
+- ``energy_fn(R, neighbor=None, f_init=None, **kwargs)``: ``U = sum_i E_i``
+  solved from scratch, as ``-Phi(stop_gradient(f*), R)``, so that
+  ``jax.grad`` gives the exact forces (envelope theorem) and derivatives
+  under jax-md's ``perturbation`` the exact stress; ``energy_at(R, neighbor,
+  solution)`` is the same at the forces of a solve already made;
+- ``interaction``: the same energy as an :class:`~foam_md.interaction.Interaction`
+  whose :class:`MorseWittenState` carries the last contact forces and slot
+  table, for minimisers: each step's solve starts from the last step's
+  forces, keeps the slot table while the candidates are unchanged, and stops
+  at ``step_tol`` times the last largest net force (``force_scale``, never
+  below ``tol``).
+"""
+from typing import Callable, NamedTuple, Optional, Sequence
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax_md import dataclasses, partition
+
+from foam_md import contacts as contacts_lib
+from foam_md import physics, precision
+from foam_md.interaction import Interaction
+from foam_md.morse_witten import newton
+from foam_md.morse_witten.problem import contact_problem, touching_beyond_margin
+from foam_md.morse_witten.slots import Slots, build_slots
+from foam_md.structures import check_radii
+from foam_md.walls import Wall, wall_arrays
+
+# a minimiser's slot table holds the contacts within 1.25 x the margin
+TABLE_MARGIN = 1.25
+# slots per bubble of a neighbour-list solve_fn (the analysis); minimisers
+# size their own tables from the data
+ANALYSIS_SLOTS = 24
+
+
+@dataclasses.dataclass
+class Solution:
+  """Result of the coupled contact-force solve.
+
+  Attributes:
+    contacts: the candidate contacts (``[c]`` arrays).
+    force: ``[c]`` contact forces f_c (0 for open or non-candidate contacts).
+    x_i, x_j: ``[c]`` facet displacements of the two bodies (``x_j`` = 0 for walls).
+    residual: ``[c]`` projected gradient; ``|x_i + x_j + delta|`` where f > 0.
+    bubble_energy: ``[n]`` E_i, eq. 9 of the original study.
+    max_residual: largest ``|residual|``; tol: the tolerance solved to.
+    iterations: Newton iterations used.
+    converged: ``max_residual <= tol``.
+    at_limit: some force reached the convexity cap (model past its validity).
+    negative_curvature: the Hessian was not positive definite on some step.
+    overflow: more candidate contacts on a bubble than slots.
+    edge_force: a pair or wall outside the candidate margin would touch: the
+      bulges of the solved shapes close its gap (raise ``margin``).
+    valid: none of the above failures.
+  """
+  contacts: contacts_lib.Contacts
+  force: jnp.ndarray
+  x_i: jnp.ndarray
+  x_j: jnp.ndarray
+  residual: jnp.ndarray
+  bubble_energy: jnp.ndarray
+  max_residual: jnp.ndarray
+  tol: jnp.ndarray
+  iterations: jnp.ndarray
+  converged: jnp.ndarray
+  at_limit: jnp.ndarray
+  negative_curvature: jnp.ndarray
+  overflow: jnp.ndarray
+  edge_force: jnp.ndarray
+  valid: jnp.ndarray
+
+  def contact_fields(self, c: int) -> dict:
+    """The facet displacements of contact ``c`` for ``results.json``."""
+    fields = {'x_i': float(self.x_i[c])}
+    if self.contacts.wall[c] < 0:
+      fields['x_j'] = float(self.x_j[c])
+    return fields
+
+  def extra(self) -> dict:
+    return {'bubble_energies': np.asarray(self.bubble_energy).tolist(),
+            'solver': {'iterations': int(self.iterations),
+                       'max_residual': float(self.max_residual)}}
+
+  def validity(self, radii) -> tuple:
+    """``(valid, one-line reason or None, sorted invalid bubbles)`` on the host."""
+    if self.valid:
+      return True, None, []
+    reasons = []
+    if not self.converged:
+      reasons.append(f'contact solve did not converge in {int(self.iterations)} iterations '
+                     f'(residual {float(self.max_residual):.2e})')
+    if self.at_limit:
+      reasons.append('compressed past the Morse-Witten limit: a contact force reached the '
+                     'convexity bound 8 pi R exp(-11/6)')
+    if self.negative_curvature:
+      reasons.append('the contact equations lost their convexity (no physical solution)')
+    if self.overflow:
+      reasons.append('more candidate contacts on a bubble than the slots allow')
+    if self.edge_force:
+      reasons.append('a contact at the edge of the candidate margin carries force; raise model.margin')
+    con, radii = self.contacts, np.asarray(radii)
+    pair = con.wall < 0
+    r_min = np.where(pair, np.minimum(radii[con.i], radii[np.where(pair, con.j, 0)]), radii[con.i])
+    bad = con.mask & ((np.abs(self.residual) > self.tol)
+                      | (self.force >= physics.CONVEXITY_LIMIT * r_min * (1. - 1e-5)))
+    if not bad.any():
+      bad = con.mask & (self.force > 0)
+    bubbles = set(con.i[bad].tolist()) | set(con.j[bad & pair].tolist())
+    return False, '; '.join(reasons), sorted(int(b) for b in bubbles)
+
+
+@dataclasses.dataclass
+class MorseWittenState:
+  """What a Morse-Witten minimiser carries from step to step.
+
+  Attributes:
+    force: ``[c]`` the contact forces of the last solve.
+    i, j, wall: ``[c]`` the candidate each force belongs to (-2: none yet).
+    in_table: ``[c]`` candidates the slot table holds.
+    slots: the slot table ``[n, k]`` (``k`` is the state's capacity).
+    overflow: a bubble had more candidates than ``k`` slots.
+  """
+  force: jnp.ndarray
+  i: jnp.ndarray
+  j: jnp.ndarray
+  wall: jnp.ndarray
+  in_table: jnp.ndarray
+  slots: Slots
+  overflow: jnp.ndarray
+
+  @property
+  def capacity(self) -> int:
+    return self.slots.contact.shape[1]
+
+
+class MorseWittenFunctions(NamedTuple):
+  """See :func:`morse_witten_functions`."""
+  energy_fn: Callable
+  solve_fn: Callable
+  energy_at: Callable
+  interaction: Interaction
+
+
+def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Wall] = (),
+                           margin: float = 0.2, neighbor: bool = False,
+                           max_contacts: Optional[int] = None, tol: Optional[float] = None,
+                           max_iterations: int = 50, cg_iterations: int = 200,
+                           step_tol: float = 1e-3) -> MorseWittenFunctions:
+  """The Morse-Witten energy, solve and interaction (module docstring).
+
+  Args:
+    displacement: jax-md displacement function.
+    radii: ``[n]`` bubble radii.
+    walls: planar walls, each a contact candidate of every bubble.
+    margin: pairs count as candidate contacts while their gap is below
+      ``margin (R_i + R_j)/2`` (walls: ``margin R_i``), so that bulging
+      bubbles can touch neighbours their spheres do not reach.
+    neighbor: pairs from an ``OrderedSparse`` jax-md neighbour list passed
+      as ``neighbor=`` (else all pairs).
+    max_contacts: slots per bubble of ``solve_fn`` and ``energy_fn`` (default:
+      all ``n - 1`` partners + walls, or ``ANALYSIS_SLOTS`` with a list).
+    tol: residual tolerance (``precision.solve_tol``: 1e-12 in float64).
+    max_iterations: bound on Newton iterations; cg_iterations: on CG per step.
+    step_tol: in the interaction, each solve stops at ``step_tol`` times the
+      ``force_scale`` passed to ``apply`` (never below ``tol``); 0 solves
+      every step to ``tol``.
+  """
+  check_radii(radii, np.size(radii))
+  radii = jnp.asarray(radii, dtype=float)
+  n = radii.shape[0]
+  normals, offsets = wall_arrays(walls)
+  tol = precision.solve_tol(radii.dtype) if tol is None else tol
+  if neighbor:
+    pairs_fn = contacts_lib.neighbor_pairs
+    max_contacts = max_contacts or ANALYSIS_SLOTS
+  else:
+    all_i, all_j = contacts_lib.all_pairs(n)
+    pairs_fn = lambda _: (all_i, all_j)
+    max_contacts = max_contacts or max(n - 1 + len(walls), 1)
+  bounded = not neighbor  # all pairs: no bubble has more than max_contacts candidates
+
+  def geometry(R, nbr, **kwargs):
+    i, j = pairs_fn(nbr)
+    return contacts_lib.all_contacts(displacement, R, radii, i, j, normals, offsets, margin,
+                                     **kwargs)
+
+  def solve_problem(problem, f_init, reuse=None, solve_tol=tol):
+    # reuse: [c] where f_init belongs to the same contact (else the guess)
+    if f_init is None:
+      f0 = problem.initial_guess()
+    else:
+      f0 = jnp.clip(f_init, 0., problem.f_cap)
+      if reuse is not None:
+        f0 = jnp.where(reuse, f0, problem.initial_guess())
+      f0 = jnp.where(problem.con.mask, f0, 0.)
+    return newton.solve(problem, f0, solve_tol, max_iterations, cg_iterations)
+
+  def solve_fn(R, neighbor=None, f_init=None, **kwargs) -> Solution:
+    con = geometry(R, neighbor, **kwargs)
+    slots = build_slots(con, n, max_contacts)
+    problem = contact_problem(con, slots, radii)
+    res = solve_problem(problem, f_init)
+    f = res.force
+    x_i, x_j = problem.displacements(f)
+    max_residual = jnp.max(jnp.abs(res.residual))
+    converged = max_residual <= tol
+    at_limit = jnp.any(con.mask & (f >= problem.f_cap * (1. - 1e-9)))
+    edge_force = touching_beyond_margin(problem, f)
+    valid = (converged & ~at_limit & ~res.negative_curvature & ~slots.overflow & ~edge_force)
+    return Solution(con, f, x_i, x_j, res.residual, problem.bubble_energy(f), max_residual,
+                    jnp.asarray(tol, f.dtype), res.iterations, converged, at_limit,
+                    res.negative_curvature, slots.overflow, edge_force, valid)
+
+  def energy_fn(R, neighbor=None, f_init=None, **kwargs):
+    con = geometry(R, neighbor, **kwargs)
+    slots = build_slots(lax.stop_gradient(con), n, max_contacts)
+    problem = contact_problem(con, slots, radii)
+    f = solve_problem(problem.stopped(), f_init).force
+    # envelope theorem: differentiate Phi at the fixed optimal forces
+    return -problem.value(lax.stop_gradient(f))
+
+  def energy_at(R, neighbor, solution: Solution, **kwargs):
+    """``-Phi(f*, R)`` at the forces of ``solution``, solved at ``R``: the
+    energy there, and its gradient the exact force (no second solve)."""
+    con = geometry(R, neighbor, **kwargs)
+    slots = build_slots(lax.stop_gradient(con), n, max_contacts)
+    return -contact_problem(con, slots, radii).value(lax.stop_gradient(solution.force))
+
+  @jax.jit
+  def most_candidates(R, nbr):
+    con = geometry(R, nbr)
+    pair = (con.mask & ~con.is_wall).astype(jnp.int32)
+    count = jnp.zeros(n, jnp.int32).at[con.i].add(con.mask.astype(jnp.int32))
+    return jnp.max(count.at[jnp.where(con.is_wall, 0, con.j)].add(pair))
+
+  def init(R, neighbor=None, capacity=None) -> MorseWittenState:
+    """The state before the first solve (host): no contact known, no slot
+    table built. Its capacity is the most candidate contacts of a bubble at
+    ``R`` plus 4 (all pairs: at most ``max_contacts``), and at least
+    ``capacity``."""
+    i, _ = pairs_fn(neighbor)
+    c = i.shape[0] + n * normals.shape[0]
+    k = max(int(most_candidates(jnp.asarray(R), neighbor)) + 4, capacity or 0)
+    k = max(min(k, max_contacts) if bounded else k, 1)
+    none = -2 * jnp.ones(c, jnp.int32)
+    table = jnp.full((n, k), c, jnp.int32)
+    zeros_c = jnp.zeros(c, jnp.int32)
+    slots = Slots(table, table < c, jnp.zeros_like(table), zeros_c, zeros_c, jnp.zeros((), bool))
+    return MorseWittenState(jnp.zeros(c, radii.dtype), none, none, none, jnp.zeros(c, bool),
+                            slots, jnp.zeros((), bool))
+
+  def apply(R, state: MorseWittenState, neighbor=None, force_scale=0., **kwargs):
+    """``(energy, state)``: the solve starts from the forces of the last call
+    (contact by contact, where the same candidate is at the same index; a
+    rebuilt neighbour list falls back to the single-contact guess) and stops
+    at ``step_tol * force_scale`` (clipped to ``[tol, max(tol, 1e-3)]``)."""
+    con = geometry(R, neighbor, **kwargs)
+    fixed = lax.stop_gradient(con)
+    same = (state.i == con.i) & (state.j == con.j) & (state.wall == con.wall)
+    # the table holds the contacts within a slightly wider margin: it stays
+    # valid (contacts that left it carry zero force) until a candidate
+    # outside it appears, instead of being rebuilt whenever one crosses
+    scale = jnp.where(con.is_wall, radii[con.i], 0.5 * (radii[con.i] + radii[con.j]))
+    near = ((con.i != con.j) | con.is_wall) & (fixed.overlap > -TABLE_MARGIN * margin * scale)
+    slots, in_table = lax.cond(
+        jnp.all(same) & ~jnp.any(fixed.mask & ~state.in_table),
+        lambda: (state.slots, state.in_table),
+        lambda: (build_slots(fixed.set(mask=near | fixed.mask), n, state.capacity),
+                 near | fixed.mask))
+    problem = contact_problem(con, slots, radii)
+    solve_tol = jnp.clip(step_tol * force_scale, tol, max(tol, 1e-3))
+    f = lax.stop_gradient(solve_problem(problem.stopped(), state.force, same, solve_tol).force)
+    new = lax.stop_gradient(MorseWittenState(f, con.i, con.j, con.wall, in_table, slots,
+                                             slots.overflow))
+    return -problem.value(f), new
+
+  return MorseWittenFunctions(energy_fn, solve_fn, energy_at, Interaction(init, apply))
+
+
+def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (), **kwargs):
+  """Morse-Witten energy over all pairs (small systems, no neighbour list).
+
+  Arguments as :func:`morse_witten_functions`. Returns ``(energy_fn,
+  solve_fn)``: ``energy_fn(R, f_init=None, **kwargs)`` is sum_i E_i (gamma
+  R0^2); ``solve_fn(R, f_init=None, **kwargs)`` returns the :class:`Solution`.
+  """
+  fns = morse_witten_functions(displacement, radii, walls, **kwargs)
+
+  def energy_fn(R, f_init=None, **kw):
+    return fns.energy_fn(R, None, f_init=f_init, **kw)
+
+  def solve_fn(R, f_init=None, **kw):
+    return fns.solve_fn(R, None, f_init=f_init, **kw)
+  return energy_fn, solve_fn
+
+
+def morse_witten_neighbor_list(displacement: Callable, box, radii, walls: Sequence[Wall] = (),
+                               margin: float = 0.2, max_contacts: int = ANALYSIS_SLOTS,
+                               tol: Optional[float] = None, max_iterations: int = 50,
+                               cg_iterations: int = 200, step_tol: float = 1e-3,
+                               dr_threshold: float = 0.2, **neighbor_kwargs):
+  """Morse-Witten energy on a jax-md ``OrderedSparse`` neighbour list.
+
+  ``box``, ``dr_threshold`` and ``neighbor_kwargs`` go to
+  ``jax_md.partition.neighbor_list`` with the cutoff ``(2 + margin) max(R)``;
+  the rest as :func:`morse_witten_functions`. Returns ``(neighbor_fn,
+  energy_fn(R, neighbor, ...), solve_fn(R, neighbor, ...))``.
+  """
+  check_radii(radii, np.size(radii))
+  neighbor_kwargs.setdefault('format', partition.OrderedSparse)
+  neighbor_fn = partition.neighbor_list(displacement, box, (2. + margin) * float(np.max(radii)),
+                                        dr_threshold, **neighbor_kwargs)
+  fns = morse_witten_functions(displacement, radii, walls, margin, True, max_contacts, tol,
+                               max_iterations, cg_iterations, step_tol)
+  return neighbor_fn, fns.energy_fn, fns.solve_fn

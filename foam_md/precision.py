@@ -1,0 +1,25 @@
+"""Default tolerances by floating-point precision, stated once.
+
+float64 resolves the Morse-Witten contact residual to 1e-12 and net forces to
+1e-10; float32 (eps 1.2e-7) to about 1e-5 for both.
+"""
+import numpy as np
+
+SOLVE_TOL = {np.dtype(np.float64): 1e-12, np.dtype(np.float32): 1e-5}
+FORCE_TOL = {np.dtype(np.float64): 1e-10, np.dtype(np.float32): 1e-5}
+
+
+def solve_tol(dtype) -> float:
+  """Default Morse-Witten residual tolerance ``|x_i + x_j + delta|``."""
+  return SOLVE_TOL[np.dtype(dtype)]
+
+
+def force_tol(dtype) -> float:
+  """Default convergence threshold on the largest net force of a free bubble."""
+  return FORCE_TOL[np.dtype(dtype)]
+
+
+def default_dtype():
+  """The dtype JAX makes floats in now (float64 with ``jax_enable_x64``)."""
+  import jax.numpy as jnp
+  return jnp.zeros(()).dtype
