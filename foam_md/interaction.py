@@ -32,9 +32,8 @@ class Interaction(NamedTuple):
   apply: Callable
 
 
-@dataclasses.dataclass
-class EmptyState:
-  """The state of an energy that carries nothing."""
+class Unbounded:
+  """Mixin of states that hold nothing sized: never overflow, no capacity."""
 
   @property
   def overflow(self):
@@ -43,6 +42,11 @@ class EmptyState:
   @property
   def capacity(self):
     return None
+
+
+@dataclasses.dataclass
+class EmptyState(Unbounded):
+  """The state of an energy that carries nothing."""
 
 
 @dataclasses.dataclass

@@ -27,7 +27,7 @@ from foam_md import contacts as contacts_lib
 from foam_md import durian as durian_lib
 from foam_md import morse_witten as mw_lib
 from foam_md import physics
-from foam_md.interaction import Interaction, stateless
+from foam_md.interaction import Interaction, Unbounded, stateless
 from foam_md.neighbors import ListKeeper, NeighborPolicy
 from foam_md.schema import Params
 
@@ -68,18 +68,10 @@ def value_and_grad_report(energy_fn: Callable, report_fn: Callable) -> Callable:
 
 
 @dataclasses.dataclass
-class FixedPairEnergy:
+class FixedPairEnergy(Unbounded):
   """State of a Durian minimiser that leaves out the pairs of two fixed
   bubbles: their (constant) energy, added back to every evaluation."""
   energy: jnp.ndarray
-
-  @property
-  def overflow(self):
-    return jnp.zeros((), bool)
-
-  @property
-  def capacity(self):
-    return None
 
 
 class Durian(Params, tag='durian', tag_field='name', kw_only=True):

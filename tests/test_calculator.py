@@ -7,12 +7,14 @@ from ase.optimize import BFGS
 
 from foam_md import structures
 from foam_md.calculator import FoamCalculator
-from foam_md.scene import HarmonicCage, Model, Scene
+from foam_md.external import HarmonicCage
+from foam_md.models import Durian, MorseWitten
+from foam_md.scene import Scene
 
 
 @pytest.fixture(scope='module')
 def mw_calculator():
-  return FoamCalculator(Model('morse_witten'))
+  return FoamCalculator(MorseWitten())
 
 
 def test_forces_are_minus_the_energy_gradient(mw_calculator):
@@ -32,18 +34,18 @@ def test_ase_bfgs_with_fixatoms_matches_the_foam_md_minimiser(mw_calculator):
   BFGS(atoms, logfile=None).run(fmax=1e-10, steps=200)
   np.testing.assert_array_equal(atoms.positions[1:], start[1:])
   np.testing.assert_allclose(atoms.positions[0], 0., atol=1e-9)
-  reference = Scene(start, 1.0, model=Model('morse_witten'), fixed='outer').equilibrate()
+  reference = Scene(start, 1.0, model=MorseWitten(), fixed='outer').equilibrate()
   assert atoms.get_potential_energy() == pytest.approx(reference.energy, rel=1e-12)
 
 
 def test_externals_and_periodic_cells():
   atoms = structures.fcc_crystal(0.2, (2, 2, 2))
-  atoms.calc = FoamCalculator(Model('durian'))
+  atoms.calc = FoamCalculator(Durian())
   d = structures.nn_distance(0.2)
   # 6 contacts per bubble, each (k/2) delta^2
   assert atoms.get_potential_energy() == pytest.approx(32 * 6 * 0.25 * (2 - d) ** 2, rel=1e-12)
   assert np.abs(atoms.get_forces()).max() < 1e-12
   pair = structures.bubble_pair(2.0)
-  pair.calc = FoamCalculator(Model('durian'), externals=[HarmonicCage(r0=0.5)])
+  pair.calc = FoamCalculator(Durian(), externals=[HarmonicCage(r0=0.5)])
   # both bubbles at r = 1: the cage stretch is 0.5 each, no overlap
   assert pair.get_potential_energy() == pytest.approx(2 * 0.5 ** 2, rel=1e-14)
