@@ -20,6 +20,7 @@ never silent. A new run starts with at least the capacity the last run grew
 to, and with the last list updated to its positions (no recompilation).
 """
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Optional, Sequence
 
@@ -128,6 +129,16 @@ def progress_bar(total: int) -> Observer:
     if report.steps >= total:
       bar.close()
   return Observer(update)
+
+
+def compile_in_parallel(lowered: Sequence) -> None:
+  """Compile lowered jitted programs (``jax.jit(f).lower(...)``) at once, one
+  thread each. XLA compiles outside the GIL, and a jitted call with the same
+  arguments then reuses the executable, so a cold run waits for the slowest
+  program instead of the sum of them (measured: 9.4 s serial, 3.3 s in
+  threads for the three Morse-Witten programs of the 13-bubble cell)."""
+  with ThreadPoolExecutor(max(len(lowered), 1)) as pool:
+    list(pool.map(lambda program: program.compile(), lowered))
 
 
 def _as_observer(o) -> Observer:
@@ -246,6 +257,17 @@ class Equilibrator:
         return neighbor, 0
       return self._lists.at(R, fresh=True), 1
     return self._lists.at(R), 0
+
+  def lowered(self, R, neighbor=None, **energy_kwargs) -> list:
+    """The programs a run from ``R`` compiles first (its start and its
+    chunk), lowered for :func:`compile_in_parallel`."""
+    R = jnp.asarray(R)
+    kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
+    neighbor, _ = self._neighbor(R, neighbor)
+    estate = self._energy_state(R, neighbor, self._capacity)
+    state = jax.eval_shape(self._init, R, neighbor, estate, kw)[0]
+    return [self._init.lower(R, neighbor, estate, kw),
+            self._run_chunk.lower(state, neighbor, self.chunk, 0, kw)]
 
   def _energy_state(self, R, neighbor, capacity):
     return self.interaction.init(R, neighbor, capacity)

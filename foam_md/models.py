@@ -164,12 +164,7 @@ class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):
     if neighbors is not None:
       neighbor_fn = neighbors.neighbor_fn(space, self.interaction_range(radii))
     energy = stateless(fns.energy_fn, uses_neighbor=True)
-
-    def evaluate(R, neighbor=None, **kwargs):
-      sol = fns.solve_fn(R, neighbor, **kwargs)
-      energy, grad = jax.value_and_grad(fns.energy_at)(R, neighbor, sol, **kwargs)
-      return energy, grad, sol
     # a fixed bubble's contacts shape its free neighbours through G: the
     # minimiser keeps every contact
-    return ModelParts(neighbor_fn, energy, evaluate, fns.interaction, neighbor_fn,
+    return ModelParts(neighbor_fn, energy, fns.evaluate, fns.interaction, neighbor_fn,
                       range_limited=True)

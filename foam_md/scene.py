@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from foam_md import analysis, structures
-from foam_md.equilibrate import Equilibrator, Observer
+from foam_md.equilibrate import Equilibrator, Observer, compile_in_parallel
 from foam_md.errors import FoamInputError
 from foam_md.interaction import combine, energy_function
 from foam_md.models import Durian
@@ -119,6 +119,7 @@ class Scene:
     # lists at new positions keep one structure: evaluations compile once
     self._lists = ListKeeper(self.neighbor_fn) if self.neighbor_fn is not None else None
     self._equilibrators = {}
+    self._compiled = set()  # equilibrators whose programs were compiled ahead
     self._evaluate = jax.jit(self._evaluation)
 
   @classmethod
@@ -175,6 +176,13 @@ class Scene:
     validity stops (``stop_reason``) at the end of a chunk that left it."""
     eq = self.equilibrator(method, force_tol, chunk, dt, step, record_every)
     R = jnp.asarray(self.positions if positions is None else positions)
+    if eq not in self._compiled:
+      # the run's start, its chunk and the evaluation (range checks and the
+      # analysis after the run) compile side by side
+      kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
+      compile_in_parallel(eq.lowered(R, **energy_kwargs)
+                          + [self._evaluate.lower(R, self.allocate(R), kw)])
+      self._compiled.add(eq)
     observers = list(observers)
     if self.parts.range_limited:
       observers.append(Observer(lambda report: self._left_range(

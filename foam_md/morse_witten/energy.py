@@ -8,8 +8,9 @@ source (all pairs or a jax-md neighbour list),
 - ``energy_fn(R, neighbor=None, f_init=None, **kwargs)``: ``U = sum_i E_i``
   solved from scratch, as ``-Phi(stop_gradient(f*), R)``, so that
   ``jax.grad`` gives the exact forces (envelope theorem) and derivatives
-  under jax-md's ``perturbation`` the exact stress; ``energy_at(R, neighbor,
-  solution)`` is the same at the forces of a solve already made;
+  under jax-md's ``perturbation`` the exact stress;
+- ``evaluate(R, neighbor=None, **kwargs) -> (energy, dE/dR, Solution)``
+  from one solve (the analysis);
 - ``interaction``: the same energy as an :class:`~foam_md.interaction.Interaction`
   whose :class:`MorseWittenState` carries the last contact forces and slot
   table, for minimisers: each step's solve starts from the last step's
@@ -145,7 +146,7 @@ class MorseWittenFunctions(NamedTuple):
   """See :func:`morse_witten_functions`."""
   energy_fn: Callable
   solve_fn: Callable
-  energy_at: Callable
+  evaluate: Callable
   interaction: Interaction
 
 
@@ -203,36 +204,56 @@ def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Wall] 
       f0 = jnp.where(problem.con.mask, f0, 0.)
     return newton.solve(problem, f0, solve_tol, max_iterations, cg_iterations)
 
-  def solve_fn(R, neighbor=None, f_init=None, **kwargs) -> Solution:
+  def solved(R, neighbor, f_init, **kwargs):
+    """``(problem, SolveResult)`` at ``R``: the solve runs on the problem
+    under ``stop_gradient``, which shares its Green's-function table."""
     con = geometry(R, neighbor, **kwargs)
-    slots = build_slots(con, n, max_contacts)
+    slots = build_slots(lax.stop_gradient(con), n, max_contacts)
     problem = contact_problem(con, slots, radii)
-    res = solve_problem(problem, f_init)
-    f = res.force
+    return problem, solve_problem(problem.stopped(), f_init)
+
+  def solution(problem, res) -> Solution:
+    con, f = problem.con, res.force
     x_i, x_j = problem.displacements(f)
     max_residual = jnp.max(jnp.abs(res.residual))
     converged = max_residual <= tol
     at_limit = jnp.any(con.mask & (f >= problem.f_cap * (1. - 1e-9)))
     edge_force = touching_beyond_margin(problem, f)
-    valid = (converged & ~at_limit & ~res.negative_curvature & ~slots.overflow & ~edge_force)
+    overflow = problem.slots.overflow
+    valid = converged & ~at_limit & ~res.negative_curvature & ~overflow & ~edge_force
     return Solution(con, f, x_i, x_j, res.residual, problem.bubble_energy(f), max_residual,
                     jnp.asarray(tol, f.dtype), res.iterations, converged, at_limit,
-                    res.negative_curvature, slots.overflow, edge_force, valid)
+                    res.negative_curvature, overflow, edge_force, valid)
+
+  def solve_fn(R, neighbor=None, f_init=None, **kwargs) -> Solution:
+    problem, res = solved(R, neighbor, f_init, **kwargs)
+    return solution(problem, res)
 
   def energy_fn(R, neighbor=None, f_init=None, **kwargs):
-    con = geometry(R, neighbor, **kwargs)
-    slots = build_slots(lax.stop_gradient(con), n, max_contacts)
-    problem = contact_problem(con, slots, radii)
-    f = solve_problem(problem.stopped(), f_init).force
+    problem, res = solved(R, neighbor, f_init, **kwargs)
     # envelope theorem: differentiate Phi at the fixed optimal forces
-    return -problem.value(lax.stop_gradient(f))
+    return -problem.value(lax.stop_gradient(res.force))
 
-  def energy_at(R, neighbor, solution: Solution, **kwargs):
-    """``-Phi(f*, R)`` at the forces of ``solution``, solved at ``R``: the
-    energy there, and its gradient the exact force (no second solve)."""
-    con = geometry(R, neighbor, **kwargs)
-    slots = build_slots(lax.stop_gradient(con), n, max_contacts)
-    return -contact_problem(con, slots, radii).value(lax.stop_gradient(solution.force))
+  def evaluate(R, neighbor=None, **kwargs):
+    """``(energy, dE/dR [n, 3], Solution)`` from one solve and one
+    geometry (the analysis's evaluation)."""
+    def energy(R):
+      problem, res = solved(R, neighbor, None, **kwargs)
+      return -problem.value(lax.stop_gradient(res.force)), solution(problem.stopped(), res)
+    (e, sol), grad = jax.value_and_grad(energy, has_aux=True)(R)
+    return e, grad, sol
+
+  interaction = _warm_interaction(geometry, solve_problem, radii, margin, max_contacts,
+                                 bounded, tol, step_tol)
+  return MorseWittenFunctions(energy_fn, solve_fn, evaluate, interaction)
+
+
+def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, bounded, tol,
+                      step_tol) -> Interaction:
+  """The Morse-Witten :class:`Interaction` of :func:`morse_witten_functions`
+  (its ``geometry(R, neighbor, **kwargs) -> Contacts`` and ``solve_problem``):
+  a minimiser's energy, with the last forces and slot table in the state."""
+  n = radii.shape[0]
 
   @jax.jit
   def most_candidates(R, nbr):
@@ -246,8 +267,7 @@ def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Wall] 
     table built. Its capacity is the most candidate contacts of a bubble at
     ``R`` plus 4 (all pairs: at most ``max_contacts``), and at least
     ``capacity``."""
-    i, _ = pairs_fn(neighbor)
-    c = i.shape[0] + n * normals.shape[0]
+    c = jax.eval_shape(geometry, jnp.asarray(R), neighbor).i.shape[0]
     k = max(int(most_candidates(jnp.asarray(R), neighbor)) + 4, capacity or 0)
     k = max(min(k, max_contacts) if bounded else k, 1)
     none = -2 * jnp.ones(c, jnp.int32)
@@ -282,7 +302,7 @@ def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Wall] 
                                              slots.overflow))
     return -problem.value(f), new
 
-  return MorseWittenFunctions(energy_fn, solve_fn, energy_at, Interaction(init, apply))
+  return Interaction(init, apply)
 
 
 def morse_witten(displacement: Callable, radii, walls: Sequence[Wall] = (), **kwargs):
