@@ -32,7 +32,7 @@ from jax import lax
 from foam_md import precision
 from foam_md.errors import FoamInputError
 from foam_md.interaction import Interaction, next_capacity, stack
-from foam_md.minimize import force_function, minimizer
+from foam_md.minimize import force_function, method as minimizer_method, stepper
 from foam_md.neighbors import ListKeeper
 
 # redoing a chunk more often than this means the structure is exploding
@@ -190,8 +190,9 @@ class Equilibrator:
     self._lists = ListKeeper(neighbor_fn) if neighbor_fn is not None else None
     self._capacity = None  # the largest the energy state grew to in earlier runs
     use_nbr = neighbor_fn is not None
-    init_fn, apply_fn = minimizer(method, force_function(interaction, free), shift_fn, radii,
-                                  dt, step)
+    fresh, step_fn = stepper(minimizer_method(method, shift_fn, radii, dt, step),
+                             force_function(interaction, free))
+    self._fresh = fresh
     force_tol = self.force_tol
     slots = 0 if record_every is None else chunk // record_every + 1
 
@@ -205,26 +206,29 @@ class Equilibrator:
       return over | (nbr.did_buffer_overflow != 0) if use_nbr else over
 
     def run_chunk(state, nbr, budget, start, kwargs):
+      # a fresh state first evaluates its force (the run's start, not a step)
       def cond(carry):
         state, nbr, k, maxf, _, _ = carry
-        return (k < budget) & (maxf > force_tol) & ~overflow(state, nbr) & jnp.isfinite(maxf)
+        going = (k < budget) & (maxf > force_tol) & ~overflow(state, nbr) & jnp.isfinite(maxf)
+        return state.fresh | going
 
       def body(carry):
         state, nbr, k, _, hist, frames = carry
-        state = apply_fn(state, neighbor=nbr, **kwargs)
+        started = state.fresh
+        state = step_fn(state, neighbor=nbr, **kwargs)
         if use_nbr:
           nbr = nbr.update(state.position)
         maxf, meanf = stats(state.force)
-        hist = hist.at[k].set(jnp.stack([maxf, meanf]))
+        hist = hist.at[jnp.where(started, chunk, k)].set(jnp.stack([maxf, meanf]), mode='drop')
         if slots:
           step = start + k + 1
           # the multiples of record_every in (start, step], counted from 0
-          slot = jnp.where(step % record_every == 0,
+          slot = jnp.where((step % record_every == 0) & ~started,
                            step // record_every - start // record_every - 1, slots)
           frames = jax.tree_util.tree_map(
               lambda buf, x: buf.at[slot].set(x, mode='drop'), frames,
               (step, state.position, state.force, state.energy))
-        return state, nbr, k + 1, maxf, hist, frames
+        return state, nbr, k + jnp.where(started, 0, 1), maxf, hist, frames
 
       maxf0 = stats(state.force)[0]
       hist = jnp.zeros((chunk, 2), radii.dtype)
@@ -232,17 +236,11 @@ class Equilibrator:
                 jnp.zeros((slots, n, 3), radii.dtype), jnp.zeros(slots, radii.dtype))
       state, nbr, k, maxf, hist, frames = lax.while_loop(
           cond, body, (state, nbr, 0, maxf0, hist, frames))
-      return state, nbr, k, maxf, hist, frames
-
-    def init(R, nbr, energy_state, kwargs):
-      state = init_fn(R, energy_state, neighbor=nbr, **kwargs)
-      return state, stats(state.force)
+      return state, nbr, k, maxf, stats(state.force)[1], hist, frames
 
     self._run_chunk = jax.jit(run_chunk)
-    self._init = jax.jit(init)
     # a parameter sweep as one batch: every point advances in the same chunk
     self._run_chunk_batch = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, 0, 0, 0)))
-    self._init_batch = jax.jit(jax.vmap(init, in_axes=(None, None, 0, 0)))
 
   # -- host side ------------------------------------------------------------
 
@@ -259,15 +257,13 @@ class Equilibrator:
     return self._lists.at(R), 0
 
   def lowered(self, R, neighbor=None, **energy_kwargs) -> list:
-    """The programs a run from ``R`` compiles first (its start and its
-    chunk), lowered for :func:`compile_in_parallel`."""
+    """The program a run from ``R`` compiles (its chunk, which also makes
+    its start), lowered for :func:`compile_in_parallel`."""
     R = jnp.asarray(R)
     kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
     neighbor, _ = self._neighbor(R, neighbor)
-    estate = self._energy_state(R, neighbor, self._capacity)
-    state = jax.eval_shape(self._init, R, neighbor, estate, kw)[0]
-    return [self._init.lower(R, neighbor, estate, kw),
-            self._run_chunk.lower(state, neighbor, self.chunk, 0, kw)]
+    state = self._fresh(R, self._energy_state(R, neighbor, self._capacity))
+    return [self._run_chunk.lower(state, neighbor, self.chunk, 0, kw)]
 
   def _energy_state(self, R, neighbor, capacity):
     return self.interaction.init(R, neighbor, capacity)
@@ -292,11 +288,14 @@ class Equilibrator:
       states = [self._energy_state(R, neighbor, capacity) for R in positions]
     return neighbor, states
 
-  def _chunk_report(self, run: _Run, state, nbr, k, maxf, hist, frames, realloc) -> Report:
-    """Book a chunk of ``k`` steps into ``run`` and report it."""
+  def _chunk_report(self, run: _Run, state, nbr, k, maxf, meanf, hist, frames,
+                    realloc) -> Report:
+    """Book a chunk of ``k`` steps (0: the start) into ``run`` and report it."""
     e = float(state.energy)
     rows = np.column_stack([np.arange(run.steps + 1, run.steps + k + 1), hist[:k],
                             np.full(k, np.nan)])
+    if not k:
+      rows = np.array([[0, float(maxf), meanf, e]])
     rows[-1, 3] = e
     run.rows.append(rows)
     run.steps += k
@@ -306,8 +305,8 @@ class Equilibrator:
     recorded = [Frame(int(s), p, f, float(en)) for s, p, f, en in zip(*frames) if s >= 0]
     if not recorded or recorded[-1].step != run.steps:
       recorded.append(Frame(run.steps, np.asarray(state.position), np.asarray(state.force), e))
-    return Report(run.steps, k, state.position, state.force, e, run.max_force,
-                  float(hist[k - 1, 1]), rows, recorded, nbr, realloc)
+    return Report(run.steps, k, state.position, state.force, e, run.max_force, meanf, rows,
+                  recorded, nbr, realloc)
 
   def irun(self, R, max_steps: int = 100_000, neighbor=None, **energy_kwargs) -> Iterator[Report]:
     """Equilibrate from positions ``R`` ``[n, 3]``, yielding a :class:`Report`
@@ -318,17 +317,12 @@ class Equilibrator:
     R = jnp.asarray(R)
     kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
     neighbor, reallocations = self._neighbor(R, neighbor)
-    estate = self._energy_state(R, neighbor, self._capacity)
-    state, (maxf, meanf) = self._init(R, neighbor, estate, kw)
-    run = _Run()
-    run.max_force, run.energy = float(maxf), float(state.energy)
-    rows = np.array([[0, run.max_force, float(meanf), run.energy]])
-    frame = Frame(0, np.asarray(state.position), np.asarray(state.force), run.energy)
-    yield Report(0, 0, state.position, state.force, run.energy, run.max_force, float(meanf),
-                 rows, [frame], neighbor, reallocations)
-    retries = 0
-    while run.steps < max_steps and not run.max_force <= self.force_tol and run.reason is None:
-      budget = min(self.chunk, max_steps - run.steps)
+    state = self._fresh(R, self._energy_state(R, neighbor, self._capacity))
+    run, retries = _Run(), 0
+    while state.fresh or (run.steps < max_steps and not run.max_force <= self.force_tol
+                          and run.reason is None):
+      # a fresh state's chunk of 0 steps evaluates the start
+      budget = 0 if state.fresh else min(self.chunk, max_steps - run.steps)
       out = self._run_chunk(state, neighbor, budget, run.steps, kw)
       new_state, new_nbr = out[0], out[1]
       nbr_over = neighbor is not None and bool(new_nbr.did_buffer_overflow)
@@ -339,13 +333,13 @@ class Equilibrator:
         state = state.set(energy_state=estate)
         reallocations += 1
         continue
-      retries = 0
-      state, neighbor, k, hist = new_state, new_nbr, int(out[2]), np.asarray(out[4])
+      retries, state, neighbor = 0, new_state, new_nbr
       self._capacity = state.energy_state.capacity
       if self._lists is not None:
         self._lists.keep(neighbor)
-      yield self._chunk_report(run, state, neighbor, k, out[3], hist,
-                               [np.asarray(x) for x in out[5]], reallocations)
+      yield self._chunk_report(run, state, neighbor, int(out[2]), out[3], float(out[4]),
+                               np.asarray(out[5]), [np.asarray(x) for x in out[6]],
+                               reallocations)
 
   def run(self, R, max_steps: int = 100_000, neighbor=None, observers: Sequence = (),
           progress: Optional[bool] = None, **energy_kwargs) -> Result:
@@ -401,20 +395,17 @@ class Equilibrator:
 
     def member(tree, m):
       return jax.tree_util.tree_map(lambda x: x[m], tree)
-    estate = stack([self._energy_state(R, None, self._capacity)] * b)
-    state, (maxf, meanf) = self._init_batch(R, None, estate, kw)
+    state = stack([self._fresh(R, self._energy_state(R, None, self._capacity))] * b)
     runs = [_Run() for _ in range(b)]
-    for m, run in enumerate(runs):
-      run.max_force, run.energy = float(maxf[m]), float(state.energy[m])
-      run.rows.append(np.array([[0, run.max_force, float(meanf[m]), run.energy]]))
     reallocations, retries = np.zeros(b, int), 0
 
     def active():
       return np.array([r.steps < max_steps and not r.max_force <= self.force_tol
                        and r.reason is None for r in runs])
-    while active().any():
-      budget = np.where(active(), np.minimum(self.chunk, max_steps - np.array([r.steps for r in runs])), 0)
+    while bool(np.any(state.fresh)) or active().any():
       starts = np.array([r.steps for r in runs])
+      budget = np.where(active() & ~np.asarray(state.fresh),
+                        np.minimum(self.chunk, max_steps - starts), 0)
       out = self._run_chunk_batch(state, None, budget, starts, kw)
       new_state = out[0]
       over = np.asarray(new_state.energy_state.overflow)
@@ -425,13 +416,15 @@ class Equilibrator:
         state = state.set(energy_state=stack(states))
         reallocations += over
         continue
-      retries = 0
+      retries, started = 0, np.asarray(state.fresh)
       state = new_state
-      k, maxf, hist = np.asarray(out[2]), np.asarray(out[3]), np.asarray(out[4])
-      frames = [np.asarray(x) for x in out[5]]
-      for m in np.flatnonzero(k):
-        self._chunk_report(runs[m], member(state, m), None, int(k[m]), maxf[m], hist[m],
-                           [f[m] for f in frames], 0)
+      k, maxf, meanf, hist = (np.asarray(x) for x in out[2:6])
+      frames = [np.asarray(x) for x in out[6]]
+      for m in np.flatnonzero(k | started):
+        self._chunk_report(runs[m], member(state, m), None, int(k[m]), maxf[m], float(meanf[m]),
+                           hist[m], [f[m] for f in frames], 0)
+        if started[m]:
+          continue
         if runs[m].reason is None and stop_fn is not None:
           runs[m].reason = stop_fn(member(state.position, m), **{key: v[m] for key, v in kw.items()})
     self._capacity = state.energy_state.capacity

@@ -1,8 +1,10 @@
 """Minimisers that move the free bubbles on an energy that carries a state.
 
-Each method is a jax-md style ``(init_fn, apply_fn)`` pair on a
-:class:`MinimizerState`, for a ``force_fn(R, energy_state, **kwargs) ->
-(F, energy_state, energy)`` (see :func:`force_function`):
+Each method is a :class:`Method`, its step split around the one force
+evaluation, driven by :func:`stepper` on a :class:`MinimizerState` for a
+``force_fn(R, energy_state, **kwargs) -> (F, energy_state, energy)`` (see
+:func:`force_function`); :func:`minimizer` gives jax-md's ``(init_fn,
+apply_fn)`` pair of it:
 
 - ``fire`` (default): jax-md's FIRE (``jax_md.minimize.fire_descent``), the
   same velocity-Verlet step and FIRE update operation by operation, with the
@@ -15,7 +17,7 @@ Each method is a jax-md style ``(init_fn, apply_fn)`` pair on a
   temperature, i.e. the gradient step ``dr = (dt / gamma) F`` (what
   ``jax_md.simulate.brownian`` does at ``kT = 0``, without drawing noise).
 """
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 import jax
@@ -39,10 +41,12 @@ class DescentState:
 class MinimizerState:
   """A minimiser's state: ``dynamics`` (jax-md's ``FireDescentState`` or a
   :class:`DescentState`, both with ``position`` and ``force``), the energy's
-  state and the ``energy`` at ``dynamics.position``."""
+  state, the ``energy`` at ``dynamics.position``, and ``fresh``: no force is
+  known yet (the next step evaluates it where the bubbles stand)."""
   dynamics: object
   energy_state: object
   energy: jnp.ndarray
+  fresh: jnp.ndarray
 
   @property
   def position(self):
@@ -51,6 +55,16 @@ class MinimizerState:
   @property
   def force(self):
     return self.dynamics.force
+
+
+class Method(NamedTuple):
+  """A minimiser as three pure pieces around its one force evaluation:
+  ``start(R, F) -> dynamics`` (the state at ``R`` with its force known),
+  ``move(dynamics) -> (dynamics, R_next)`` (before the force at the next
+  positions) and ``finish(dynamics, R_next, F) -> dynamics`` (after it)."""
+  start: Callable
+  move: Callable
+  finish: Callable
 
 
 def force_function(interaction: Interaction, free) -> Callable:
@@ -75,57 +89,65 @@ def _largest(F):
   return jnp.max(jnp.linalg.norm(F, axis=1))
 
 
-def descent(force_fn: Callable, shift_fn: Callable, radii, step: float = 0.1,
-            max_move: float = 0.1):
+def stepper(method: Method, force_fn: Callable):
+  """``(fresh(R, energy_state), step(state, **kwargs))``: a fresh state
+  knows no force; a step of it evaluates the force where the bubbles stand
+  (the start), any other step moves them. The force evaluation is written
+  once, so a program that starts and steps compiles it once."""
+  def fresh(R, energy_state):
+    return MinimizerState(method.start(R, jnp.zeros_like(R)), energy_state,
+                          jnp.zeros((), R.dtype), jnp.ones((), bool))
+
+  def step(state, **kwargs):
+    moved, R_next = method.move(state.dynamics)
+    R = jnp.where(state.fresh, state.position, R_next)
+    scale = jnp.where(state.fresh, 0., _largest(state.force))
+    F, energy_state, e = force_fn(R, state.energy_state, force_scale=scale, **kwargs)
+    dynamics = jax.tree_util.tree_map(lambda a, b: jnp.where(state.fresh, a, b),
+                                      method.start(R, F), method.finish(moved, R, F))
+    return MinimizerState(dynamics, energy_state, e, jnp.zeros((), bool))
+  return fresh, step
+
+
+def descent(shift_fn: Callable, radii, step: float = 0.1, max_move: float = 0.1) -> Method:
   """Simultaneous steepest descent: each bubble moves by ``step F_i``, at
   most ``max_move R_i`` (the original study's cap is 0.1 R)."""
   cap = max_move * jnp.asarray(radii)[:, None]
 
-  def init_fn(R, energy_state, **kwargs):
-    F, energy_state, e = force_fn(R, energy_state, force_scale=0., **kwargs)
-    return MinimizerState(DescentState(R, F), energy_state, e)
-
-  def apply_fn(state, **kwargs):
-    F = state.force
-    norm = jnp.linalg.norm(F, axis=1, keepdims=True)
-    move = step * F * jnp.minimum(1., cap / jnp.maximum(step * norm, 1e-300))
-    R = shift_fn(state.position, move)
-    F_new, energy_state, e = force_fn(R, state.energy_state, force_scale=_largest(F), **kwargs)
-    return MinimizerState(DescentState(R, F_new), energy_state, e)
-  return init_fn, apply_fn
+  def move(d):
+    norm = jnp.linalg.norm(d.force, axis=1, keepdims=True)
+    displacement = step * d.force * jnp.minimum(1., cap / jnp.maximum(step * norm, 1e-300))
+    return d, shift_fn(d.position, displacement)
+  return Method(DescentState, move, lambda d, R, F: DescentState(R, F))
 
 
-def overdamped(force_fn: Callable, shift_fn: Callable, radii, dt: float = 0.1,
-               gamma: float = 1.0):
+def overdamped(shift_fn: Callable, radii, dt: float = 0.1, gamma: float = 1.0) -> Method:
   """Zero-temperature overdamped dynamics: the uncapped gradient step
   ``dr = (dt / gamma) F``."""
-  return descent(force_fn, shift_fn, radii, step=dt / gamma, max_move=np.inf)
+  return descent(shift_fn, radii, step=dt / gamma, max_move=np.inf)
 
 
-def fire(force_fn: Callable, shift_fn: Callable, dt_start: float = 0.1, dt_max: float = 0.4,
-         n_min: int = 5, f_inc: float = 1.1, f_dec: float = 0.5, alpha_start: float = 0.1,
-         f_alpha: float = 0.99):
-  """jax-md's FIRE (``minimize.fire_descent``, same parameters) on a
-  state-carrying ``force_fn``."""
+def fire(shift_fn: Callable, dt_start: float = 0.1, dt_max: float = 0.4, n_min: int = 5,
+         f_inc: float = 1.1, f_dec: float = 0.5, alpha_start: float = 0.1,
+         f_alpha: float = 0.99) -> Method:
+  """jax-md's FIRE (``minimize.fire_descent``, same parameters), split
+  around its force evaluation."""
   dt_start, dt_max, n_min, f_inc, f_dec, alpha_start, f_alpha = util.static_cast(
       dt_start, dt_max, n_min, f_inc, f_dec, alpha_start, f_alpha)
 
-  def init_fn(R, energy_state, **kwargs):
-    F, energy_state, e = force_fn(R, energy_state, force_scale=0., **kwargs)
-    dynamics = minimize.FireDescentState(R, jnp.zeros_like(R), F, 1.0, dt_start, alpha_start,
-                                         jnp.zeros((), jnp.int32))
-    return MinimizerState(dynamics, energy_state, e)
+  def start(R, F):
+    return minimize.FireDescentState(R, jnp.zeros_like(R), F, jnp.ones((), R.dtype),
+                                     dt_start, alpha_start, jnp.zeros((), jnp.int32))
 
-  def apply_fn(state, **kwargs):
-    R, P, F, M, dt, alpha, n_pos = dataclasses.unpack(state.dynamics)
-    # simulate.velocity_verlet
-    dt_vv = util.f32(dt)
-    dt_2 = util.f32(dt_vv / 2)
-    P = P + dt_2 * F
-    R = shift_fn(R, dt_vv * P / M, **kwargs)
-    F, energy_state, e = force_fn(R, state.energy_state, force_scale=_largest(state.force),
-                                  **kwargs)
-    P = P + dt_2 * F
+  def move(d):
+    # simulate.velocity_verlet, first half
+    dt_2 = util.f32(util.f32(d.dt) / 2)
+    P = d.momentum + dt_2 * d.force
+    return d.set(momentum=P), shift_fn(d.position, util.f32(d.dt) * P / d.mass)
+
+  def finish(d, R, F):
+    R_, P, F_, M, dt, alpha, n_pos = dataclasses.unpack(d)
+    P = P + util.f32(util.f32(dt) / 2) * F
     # minimize.fire_descent
     F_norm = jnp.sqrt(jnp.sum(F ** 2) + 1e-6)
     P_norm = jnp.sqrt(jnp.sum(P ** 2))
@@ -138,20 +160,27 @@ def fire(force_fn: Callable, shift_fn: Callable, dt_start: float = 0.1, dt_max: 
     alpha = jnp.where(F_dot_P > 0, jnp.where(n_pos > n_min, alpha * f_alpha, alpha), alpha)
     alpha = jnp.where(F_dot_P < 0, alpha_start, alpha)
     P = (F_dot_P >= 0) * P
-    dynamics = minimize.FireDescentState(R, P, F, M, dt, alpha, n_pos)
-    return MinimizerState(dynamics, energy_state, e)
-  return init_fn, apply_fn
+    return minimize.FireDescentState(R, P, F, M, dt, alpha, n_pos)
+  return Method(start, move, finish)
 
 
-def minimizer(method: str, force_fn: Callable, shift_fn: Callable, radii,
+def method(name: str, shift_fn: Callable, radii, dt: Optional[float] = None,
+           step: Optional[float] = None) -> Method:
+  """The :class:`Method` of a name (``dt``: FIRE's initial step, with
+  ``dt_max = 4 dt``, or the overdamped time step; ``step``: the descent
+  factor)."""
+  if name == 'fire':
+    return fire(shift_fn, dt_start=dt or 0.1, dt_max=4 * (dt or 0.1))
+  if name == 'descent':
+    return descent(shift_fn, radii, step=step or 0.1)
+  if name == 'overdamped':
+    return overdamped(shift_fn, radii, dt=dt or 0.1)
+  raise FoamInputError(f"unknown equilibration method {name!r}; use one of {', '.join(METHODS)}")
+
+
+def minimizer(name: str, force_fn: Callable, shift_fn: Callable, radii,
               dt: Optional[float] = None, step: Optional[float] = None):
-  """``(init_fn(R, energy_state, **kwargs), apply_fn(state, **kwargs))`` of
-  a method name (``dt``: FIRE's initial step, with ``dt_max = 4 dt``, or the
-  overdamped time step; ``step``: the descent factor)."""
-  if method == 'fire':
-    return fire(force_fn, shift_fn, dt_start=dt or 0.1, dt_max=4 * (dt or 0.1))
-  if method == 'descent':
-    return descent(force_fn, shift_fn, radii, step=step or 0.1)
-  if method == 'overdamped':
-    return overdamped(force_fn, shift_fn, radii, dt=dt or 0.1)
-  raise FoamInputError(f"unknown equilibration method {method!r}; use one of {', '.join(METHODS)}")
+  """jax-md's pair ``(init_fn(R, energy_state, **kwargs), apply_fn(state,
+  **kwargs))`` of a method name (see :func:`method`)."""
+  fresh, step_fn = stepper(method(name, shift_fn, radii, dt, step), force_fn)
+  return (lambda R, energy_state, **kwargs: step_fn(fresh(R, energy_state), **kwargs)), step_fn
