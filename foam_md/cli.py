@@ -1,8 +1,14 @@
 """Command line: ``foam-md run | render | export | plot``.
 
-Errors in the input print one line (``foam-md: error: ...``) and exit with
-status 2, without a traceback. Heavy modules are imported only by the command
-that needs them, so ``foam-md --help`` is instant.
+Exit statuses of ``foam-md run``: 0 when the run did what was asked
+(converged and valid, or evaluated with ``max_steps = 0`` and valid), 1 when
+it did not converge or a state is invalid, 2 for bad input: errors in the
+input print one line (``foam-md: error: ...``) without a traceback, and
+nothing is written. ``run`` switches the whole process to float64 (unless the
+config asks for float32) and on to a persistent compilation cache
+(:func:`use_float64`, :func:`enable_compilation_cache`). Heavy modules are
+imported only by the command that needs them, so ``foam-md --help`` is
+instant.
 """
 import argparse
 import os
@@ -16,29 +22,55 @@ from foam_md.errors import FoamInputError
 def _run(args):
   from foam_md import config
   cfg = config.load(args.config)
-  import jax
-  # accuracy runs in float64 unless the scene asks for float32
-  jax.config.update('jax_enable_x64', not cfg['equilibrate']['float32'])
-  _compilation_cache(jax)
+  use_float64(not cfg.equilibrate.float32)
+  enable_compilation_cache()
   from foam_md.runner import run_config
   out = Path(args.out) if args.out else Path('runs') / Path(args.config).stem
   log = (lambda line: None) if args.quiet else print
-  results = run_config(cfg, out, overwrite=args.force, log=log)
+  results = run_config(cfg, out, overwrite=args.force, log=log, config_path=args.config)
   if not args.quiet:
     t = results['timings']
     print(f'wrote {out}/results.json, history.csv'
-          f'{", trajectory.extxyz" if cfg["output"]["trajectory"] else ""}'
+          f'{", trajectory.extxyz" if cfg.output.trajectory else ""}'
           f'{", sweep.csv" if "sweep" in results else ""} '
           f'({t["total_in_run"]:.2f} s in the run, {time.perf_counter() - args.t0:.2f} s in all)')
-  return 0 if results['converged'] and results['valid'] else 1
+  return exit_status(cfg, results)
 
 
-def _compilation_cache(jax):
-  """Keep compiled XLA programs between runs (FOAM_MD_CACHE=off disables;
-  FOAM_MD_CACHE=DIR moves it), so repeating a scene skips most compile time."""
+def exit_status(cfg, results: dict) -> int:
+  """0 when the run did what was asked (converged, or evaluated with
+  ``max_steps = 0``) and every state is valid; 1 otherwise."""
+  done = results['converged'] or cfg.equilibrate.max_steps == 0
+  return 0 if done and results['valid'] else 1
+
+
+def use_float64(enable: bool) -> None:
+  """Make float64 JAX's default float type for this whole process
+  (``jax_enable_x64``), or float32 with ``enable=False``.
+
+  Accuracy runs need float64 (the Morse-Witten solve resolves 1e-12 in it,
+  about 1e-5 in float32), and a config asks for float32 by
+  ``[equilibrate] float32``. The switch is process-wide and must come before
+  any JAX array exists, so the command sets it right after reading the config
+  and before the runner builds anything; Python users set it themselves.
+  """
+  import jax
+  jax.config.update('jax_enable_x64', enable)
+
+
+def enable_compilation_cache() -> None:
+  """Keep compiled XLA programs on disk for this whole process, JAX's
+  persistent compilation cache, so that repeating a scene of the same shape
+  skips most compile time (seconds per program on a small CPU).
+
+  The cache lives in ``~/.cache/foam_md/jax``; ``FOAM_MD_CACHE=DIR`` moves it
+  and ``FOAM_MD_CACHE=off`` leaves JAX's setting alone. Programs compiling in
+  under 0.2 s are not stored (reading them back costs about as much).
+  """
   where = os.environ.get('FOAM_MD_CACHE', str(Path.home() / '.cache' / 'foam_md' / 'jax'))
   if where.lower() in ('off', '0', 'no', ''):
     return
+  import jax
   jax.config.update('jax_compilation_cache_dir', where)
   jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.2)
 

@@ -1,299 +1,365 @@
-"""Scene configuration files (TOML): schema, defaults and validation.
+"""Scene configuration files (TOML) as typed data.
 
-A config has the tables ``[model]``, ``[structure]``, ``[[external]]`` (any
-number), ``[equilibrate]``, ``[sweep]`` and ``[output]``; the README lists
-every key. :func:`load` returns plain dicts with defaults filled in and raises
-:class:`~foam_md.errors.FoamInputError` naming the offending key for an
-unknown key, a value of the wrong type or out of range.
+A config is one :class:`Config` struct with the tables ``[model]``
+(:class:`~foam_md.models.Durian` or :class:`~foam_md.models.MorseWitten`,
+tagged by ``name``), ``[structure]`` (one struct per ``kind``),
+``[[external]]`` (:class:`~foam_md.external.HarmonicCage`,
+:class:`~foam_md.walls.Wall`, :class:`~foam_md.external.Gravity`, tagged by
+``kind``), ``[equilibrate]``, ``[sweep]`` and ``[output]``; the README lists
+every key. Each default and range is written once, in a struct field;
+msgspec checks them when a file is decoded, and the tables below apply the
+same checks when they are built in Python. Rules that join several keys sit
+in the ``__post_init__`` of the struct that holds them all (:class:`Config`
+for rules across tables).
+
+:func:`load` decodes a file; every problem raises
+:class:`~foam_md.errors.FoamInputError` with one line naming the key, e.g.
+``model.k: must be > 0, got -1`` (msgspec's own wording, ``Expected `float` >
+0.0 - at `$.model.k```, is translated by :func:`foam_md.schema.message`).
 """
 import math
 import tomllib
 from pathlib import Path
+from typing import Annotated, Literal, Optional, Union
 
+import msgspec
+import msgspec.toml
+import numpy as np
+from msgspec import Meta
+
+from foam_md import structures
 from foam_md.errors import FoamInputError
+from foam_md.external import Gravity, HarmonicCage
+from foam_md.models import Durian, MorseWitten
+from foam_md.schema import Params, message
+from foam_md.walls import Wall
 
-NUMBER = (int, float)
-VECTOR = 'vector3'      # three numbers
-VECTOR_LIST = 'vectors'  # list of three-number lists
-NUMBER_OR_LIST = 'number_or_list'
-INT_LIST = 'int_list'
-
-MODELS = ('durian', 'morse_witten')
-STRUCTURES = ('positions', 'fcc_cluster', 'hcp_cluster', 'fcc_crystal', 'hcp_crystal',
-              'random', 'file', 'pair')
-EXTERNALS = ('harmonic_cage', 'wall', 'gravity')
-METHODS = ('fire', 'descent', 'overdamped')
-
-SCHEMA = {
-    'model': {
-        'name': (str, None),
-        'k': (NUMBER, 0.5),
-        'alpha': (NUMBER, 2.0),
-        'margin': (NUMBER, 0.2),
-        'tol': (NUMBER, None),
-        'max_iterations': (int, 50),
-        'force_threshold': (NUMBER, 0.5),
-        'step_tol': (NUMBER, 1e-3),
-    },
-    'structure': {
-        'kind': (str, None),
-        'positions': (VECTOR_LIST, None),
-        'radii': (NUMBER_OR_LIST, 1.0),
-        'box': ('box', None),
-        'liquid_fraction': (NUMBER, None),
-        'spacing': (NUMBER, None),
-        'repeat': (INT_LIST, [1, 1, 1]),
-        'shells': (int, 1),
-        'n_bubbles': (int, None),
-        'polydispersity': (NUMBER, 0.0),
-        'seed': (int, 0),
-        'separation': (NUMBER, 2.0),
-        'path': (str, None),
-        'index': (int, -1),
-        'fixed': ('fixed', None),
-        'displace': ('displace', None),
-    },
-    'external': {
-        'kind': (str, None),
-        'r0': (NUMBER, 1.0),
-        'k': (NUMBER, 1.0),
-        'center': (VECTOR, [0.0, 0.0, 0.0]),
-        'normal': (VECTOR, None),
-        'offset': (NUMBER, 0.0),
-        'bond_number': (NUMBER, None),
-        'up': (VECTOR, [0.0, 0.0, 1.0]),
-    },
-    'equilibrate': {
-        'method': (str, 'fire'),
-        'force_tol': (NUMBER, None),
-        'max_steps': (int, 100000),
-        'chunk': (int, 500),
-        'dt': (NUMBER, None),
-        'step': (NUMBER, None),
-        'neighbor_list': ('auto_bool', 'auto'),
-        'skin': (NUMBER, 0.2),
-        'float32': (bool, False),
-        'prerelax': ('auto_bool', 'auto'),
-    },
-    'sweep': {
-        'r0': (NUMBER_OR_LIST, None),
-        'liquid_fraction': (NUMBER_OR_LIST, None),
-        'batch': (bool, False),
-    },
-    'output': {
-        'trajectory': (bool, True),
-        'frame_every': (int, None),
-    },
-}
-REQUIRED = {'model': ('name',), 'structure': ('kind',), 'external': ('kind',)}
-_COMMON = {'kind', 'radii', 'fixed', 'displace'}
-_CLUSTER = _COMMON | {'liquid_fraction', 'spacing', 'shells', 'n_bubbles'}
-_CRYSTAL = _COMMON | {'liquid_fraction', 'repeat'}
-STRUCTURE_KEYS = {'positions': _COMMON | {'positions', 'box'},
-                  'fcc_cluster': _CLUSTER, 'hcp_cluster': _CLUSTER,
-                  'fcc_crystal': _CRYSTAL, 'hcp_crystal': _CRYSTAL,
-                  'random': _COMMON | {'n_bubbles', 'liquid_fraction', 'polydispersity', 'seed'},
-                  'file': _COMMON | {'path', 'index'},
-                  'pair': _COMMON | {'separation'}}
-# kinds whose structure a liquid fraction defines (a [sweep] can vary it)
-LIQUID_FRACTION_KINDS = ('fcc_cluster', 'hcp_cluster', 'fcc_crystal', 'hcp_crystal', 'random')
-EXTERNAL_KEYS = {'harmonic_cage': {'kind', 'r0', 'k', 'center'},
-                 'wall': {'kind', 'normal', 'offset'},
-                 'gravity': {'kind', 'bond_number', 'up'}}
+Positive = Annotated[float, Meta(gt=0)]
+NonNegative = Annotated[float, Meta(ge=0)]
+Fraction = Annotated[float, Meta(gt=0, lt=1)]  # a liquid fraction
+Count = Annotated[int, Meta(gt=0)]
+Vector = tuple[float, float, float]
+Auto = Union[bool, Literal['auto']]
+Model = Union[Durian, MorseWitten]
+External = Union[HarmonicCage, Wall, Gravity]
+# float32 resolves net forces to about 1e-5 (foam_md.precision); a tolerance
+# below 1e-6 would never be met and the run would spend its whole budget
+FLOAT32_FORCE_TOL_MIN = 1e-6
 
 
-def _is_number(v):
-  return isinstance(v, NUMBER) and not isinstance(v, bool)
+# -- [structure] ---------------------------------------------------------------
+
+class Structure(Params, tag_field='kind', kw_only=True):
+  """Keys every ``[structure]`` kind has.
+
+  Attributes:
+    radii: bubble radius (R0), or one per bubble where the kind allows it.
+    fixed: ``"outer"`` (every bubble but the fully surrounded ones) or bubble indices.
+    displace: ``[bubble, dx, dy, dz]`` moves applied before the run (R0).
+  """
+  radii: Union[float, list[float]] = 1.0
+  fixed: Union[Literal['outer'], list[int], None] = None
+  displace: Optional[list[tuple[int, float, float, float]]] = None
+  where = 'structure'
+  radius_list = False  # the kind takes a list of radii
+  varies_liquid_fraction = False  # its liquid fraction can be swept
+  needs_liquid_fraction = False  # its liquid fraction is required (unless swept)
+
+  def __post_init__(self):
+    super().__post_init__()
+    radii = self.radii if isinstance(self.radii, list) else [self.radii]
+    for n, r in enumerate(radii):
+      if r <= 0:
+        raise FoamInputError(f'structure.radii: bubble {n} has radius {r:g}; radii must be > 0')
+    if isinstance(self.radii, list) and not self.radius_list:
+      raise FoamInputError(f'structure.radii: a list of radii needs kind = "positions" or '
+                           f'"pair", not "{self.kind}"')
+
+  @property
+  def kind(self) -> str:
+    """The table's ``kind`` (its msgspec tag)."""
+    return self.__struct_config__.tag
+
+  def _check_radius_count(self, n: int) -> None:
+    if isinstance(self.radii, list) and len(self.radii) != n:
+      raise FoamInputError(f'structure.radii: {len(self.radii)} radii for {n} bubbles')
+
+  def atoms(self, liquid_fraction: Optional[float] = None, base: Optional[Path] = None):
+    """ASE ``Atoms`` of the kind (see :mod:`foam_md.structures`)."""
+    raise NotImplementedError
+
+  def _fraction(self, liquid_fraction):
+    """The liquid fraction to build at: a sweep point's, else the table's."""
+    return getattr(self, 'liquid_fraction', None) if liquid_fraction is None else liquid_fraction
+
+  def build(self, liquid_fraction: Optional[float] = None, base: Optional[Path] = None):
+    """ASE ``Atoms`` of this structure with ``displace`` applied.
+
+    Args:
+      liquid_fraction: overrides the table's (a point of a sweep).
+      base: folder a relative structure file path is taken from (the config's).
+    """
+    atoms = self.atoms(liquid_fraction, base)
+    for i, *shift in self.displace or ():
+      if not 0 <= i < len(atoms):
+        raise FoamInputError(f'structure.displace: bubble {i} does not exist '
+                             f'({len(atoms)} bubbles)')
+      atoms.positions[i] += shift
+    return atoms
 
 
-def _finite_number(v):
-  return _is_number(v) and math.isfinite(v)
+class Positions(Structure, tag='positions', kw_only=True):
+  """Bubbles at given centres (R0); ``box``: 3 sides or a 3x3 cell of rows
+  (omit for free space)."""
+  positions: Annotated[list[Vector], Meta(min_length=1)]
+  box: Optional[tuple[Union[float, Vector], Union[float, Vector], Union[float, Vector]]] = None
+  radius_list = True
 
-
-def _vector(v):
-  return isinstance(v, list) and len(v) == 3 and all(_finite_number(x) for x in v)
-
-
-def _check_type(where, kind, v):
-  ok = {
-      str: lambda: isinstance(v, str),
-      bool: lambda: isinstance(v, bool),
-      int: lambda: isinstance(v, int) and not isinstance(v, bool),
-      NUMBER: lambda: _finite_number(v),
-      VECTOR: lambda: _vector(v),
-      VECTOR_LIST: lambda: isinstance(v, list) and len(v) > 0 and all(_vector(x) for x in v),
-      NUMBER_OR_LIST: lambda: _finite_number(v) or (
-          isinstance(v, list) and len(v) > 0 and all(_finite_number(x) for x in v)),
-      INT_LIST: lambda: isinstance(v, list) and len(v) == 3 and all(
-          isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v),
-      'box': lambda: _vector(v) or (isinstance(v, list) and len(v) == 3 and all(_vector(x) for x in v)),
-      'fixed': lambda: v == 'outer' or (isinstance(v, list) and all(
-          isinstance(x, int) and not isinstance(x, bool) for x in v)),
-      'displace': lambda: isinstance(v, list) and all(
-          isinstance(x, list) and len(x) == 4 and isinstance(x[0], int)
-          and all(_finite_number(y) for y in x[1:]) for x in v),
-      'auto_bool': lambda: isinstance(v, bool) or v == 'auto',
-  }[kind]
-  if kind == VECTOR_LIST and isinstance(v, list):
-    for n, x in enumerate(v):
-      if not _vector(x):
-        raise FoamInputError(f'{where}: bubble {n} has position {x!r}; '
+  def __post_init__(self):
+    # before the generic finiteness check: name the bubble
+    for n, p in enumerate(self.positions):
+      if not all(math.isfinite(x) for x in p):
+        raise FoamInputError(f'structure.positions: bubble {n} has position {list(p)!r}; '
                              'expected 3 finite numbers')
-  if not ok():
-    expected = {str: 'a string', bool: 'true or false', int: 'an integer', NUMBER: 'a finite number',
-                VECTOR: 'a list of 3 numbers', VECTOR_LIST: 'a list of [x, y, z] lists',
-                NUMBER_OR_LIST: 'a number or a list of numbers',
-                INT_LIST: 'a list of 3 positive integers',
-                'box': 'a list of 3 lengths or a 3x3 matrix',
-                'fixed': '"outer" or a list of bubble indices',
-                'displace': 'a list of [bubble, dx, dy, dz]',
-                'auto_bool': 'true, false or "auto"'}[kind]
-    raise FoamInputError(f'{where}: expected {expected}, got {v!r}')
+    super().__post_init__()
+    if self.box is not None and len({isinstance(b, tuple) for b in self.box}) > 1:
+      raise FoamInputError(f'structure.box: expected 3 lengths or a 3x3 matrix, got {self.box!r}')
+    self._check_radius_count(len(self.positions))
+
+  def atoms(self, liquid_fraction=None, base=None):
+    n = len(self.positions)
+    return structures.from_arrays(np.asarray(self.positions, float),
+                                  np.broadcast_to(self.radii, n), self.box)
 
 
-def _table(name, where, table):
-  if not isinstance(table, dict):
-    raise FoamInputError(f'{where}: expected a table')
-  schema = SCHEMA[name]
-  for key in table:
-    if key not in schema:
-      raise FoamInputError(f'{where}.{key}: unknown key (known: {", ".join(schema)})')
-  out = {}
-  for key, (kind, default) in schema.items():
-    if key in table:
-      _check_type(f'{where}.{key}', kind, table[key])
-      out[key] = table[key]
-    else:
-      out[key] = default
-  for key in REQUIRED.get(name, ()):
-    if key not in table:
-      raise FoamInputError(f'{where}.{key}: missing')
-  return out
+class _Cluster(Structure, kw_only=True):
+  """Free-space cluster of lattice sites around a centre bubble: nearest
+  neighbours at ``spacing`` (R0) or at the distance of a crystal of
+  ``liquid_fraction`` (0.2 when neither is given); ``shells`` or
+  ``n_bubbles`` set its size."""
+  liquid_fraction: Optional[Fraction] = None
+  spacing: Optional[Positive] = None
+  shells: Count = 1
+  n_bubbles: Optional[Count] = None
+  varies_liquid_fraction = True
+
+  def __post_init__(self):
+    super().__post_init__()
+    if self.spacing is not None and self.liquid_fraction is not None:
+      raise FoamInputError('structure.spacing: give either spacing or liquid_fraction, not both')
+
+  def atoms(self, liquid_fraction=None, base=None):
+    return self.lattice(self._fraction(liquid_fraction), self.spacing, self.radii,
+                        self.shells, self.n_bubbles)
 
 
-def _choice(where, value, options):
-  if value not in options:
-    raise FoamInputError(f'{where}: unknown value {value!r} (use one of {", ".join(options)})')
+class FccCluster(_Cluster, tag='fcc_cluster', kw_only=True):
+  """A cluster of fcc sites (see :class:`_Cluster`)."""
+  lattice = staticmethod(structures.fcc_cluster)
 
 
-def _positive(where, value, strict=True):
-  if value is not None and (value <= 0 if strict else value < 0):
-    raise FoamInputError(f'{where}: must be {"> 0" if strict else ">= 0"}, got {value}')
+class HcpCluster(_Cluster, tag='hcp_cluster', kw_only=True):
+  """A cluster of ideal-hcp sites (see :class:`_Cluster`)."""
+  lattice = staticmethod(structures.hcp_cluster)
 
 
-def validate(raw: dict) -> dict:
-  """Check a parsed config and fill in defaults (see :data:`SCHEMA`)."""
-  for key in raw:
-    if key not in SCHEMA:
-      raise FoamInputError(f'{key}: unknown table (known: {", ".join(SCHEMA)})')
-  for key in ('model', 'structure'):
-    if key not in raw:
-      raise FoamInputError(f'[{key}]: missing table')
-  cfg = {name: _table(name, name, raw.get(name, {}))
-         for name in ('model', 'structure', 'equilibrate', 'sweep', 'output')}
-  externals = raw.get('external', [])
-  if isinstance(externals, dict):
-    externals = [externals]
-  if not isinstance(externals, list):
-    raise FoamInputError('external: expected [[external]] tables')
-  cfg['external'] = []
-  for n, table in enumerate(externals):
-    where = f'external[{n}]'
-    ext = _table('external', where, table)
-    _choice(f'{where}.kind', ext['kind'], EXTERNALS)
-    for key in table:
-      if key not in EXTERNAL_KEYS[ext['kind']]:
-        raise FoamInputError(f'{where}.{key}: not a key of kind "{ext["kind"]}" '
-                             f'(use {", ".join(sorted(EXTERNAL_KEYS[ext["kind"]] - {"kind"}))})')
-    if ext['kind'] == 'wall' and table.get('normal') is None:
-      raise FoamInputError(f'{where}.normal: missing')
-    if ext['kind'] == 'gravity' and table.get('bond_number') is None:
-      raise FoamInputError(f'{where}.bond_number: missing')
-    _positive(f'{where}.r0', ext['r0'], strict=False)
-    _positive(f'{where}.k', ext['k'])
-    _positive(f'{where}.bond_number', ext['bond_number'], strict=False)
-    cfg['external'].append(ext)
+class _Crystal(Structure, kw_only=True):
+  """Periodic crystal at ``liquid_fraction`` (required unless a sweep varies
+  it), ``repeat`` copies of its cell."""
+  liquid_fraction: Optional[Fraction] = None
+  repeat: tuple[Count, Count, Count] = (1, 1, 1)
+  varies_liquid_fraction = needs_liquid_fraction = True
 
-  model = cfg['model']
-  _choice('model.name', model['name'], MODELS)
-  _positive('model.k', model['k'])
-  if model['alpha'] <= 1:
-    raise FoamInputError(f'model.alpha: must be > 1, got {model["alpha"]}')
-  _positive('model.margin', model['margin'], strict=False)
-  _positive('model.tol', model['tol'])
-  _positive('model.force_threshold', model['force_threshold'])
-  _positive('model.step_tol', model['step_tol'], strict=False)
-  _positive('model.max_iterations', model['max_iterations'])
-  s = cfg['structure']
-  lf = s['liquid_fraction']
-  _choice('structure.kind', s['kind'], STRUCTURES)
-  for key in raw['structure']:
-    if key not in STRUCTURE_KEYS[s['kind']]:
-      raise FoamInputError(f'structure.{key}: not a key of kind "{s["kind"]}" (use '
-                           f'{", ".join(sorted(STRUCTURE_KEYS[s["kind"]] - {"kind"}))})')
-  if s['spacing'] is not None and (lf is not None or cfg['sweep']['liquid_fraction'] is not None):
-    raise FoamInputError('structure.spacing: give either spacing or liquid_fraction, not both')
-  radii = s['radii'] if isinstance(s['radii'], list) else [s['radii']]
-  for n, r in enumerate(radii):
-    if r <= 0:
-      raise FoamInputError(f'structure.radii: bubble {n} has radius {r}; radii must be > 0')
-  if lf is not None and not 0 < lf < 1:
-    raise FoamInputError(f'structure.liquid_fraction: must be in (0, 1), got {lf}')
-  if s['kind'] == 'positions' and s['positions'] is None:
-    raise FoamInputError('structure.positions: missing (needed for kind = "positions")')
-  if s['kind'] == 'file' and s['path'] is None:
-    raise FoamInputError('structure.path: missing (needed for kind = "file")')
-  if s['kind'] in ('fcc_crystal', 'hcp_crystal', 'random') and lf is None \
-      and cfg['sweep']['liquid_fraction'] is None:
-    raise FoamInputError(f'structure.liquid_fraction: missing (needed for kind = "{s["kind"]}")')
-  if s['kind'] == 'random' and s['n_bubbles'] is None:
-    raise FoamInputError('structure.n_bubbles: missing (needed for kind = "random")')
-  _positive('structure.shells', s['shells'])
-  _positive('structure.n_bubbles', s['n_bubbles'])
-  _positive('structure.polydispersity', s['polydispersity'], strict=False)
-  eq = cfg['equilibrate']
-  _choice('equilibrate.method', eq['method'], METHODS)
-  _positive('equilibrate.force_tol', eq['force_tol'])
-  _positive('equilibrate.max_steps', eq['max_steps'], strict=False)
-  _positive('equilibrate.chunk', eq['chunk'])
-  _positive('equilibrate.dt', eq['dt'])
-  _positive('equilibrate.step', eq['step'])
-  _positive('equilibrate.skin', eq['skin'])
-  _positive('output.frame_every', cfg['output']['frame_every'])
-  sweep = cfg['sweep']
-  if sweep['r0'] is not None and not any(e['kind'] == 'harmonic_cage' for e in cfg['external']):
-    raise FoamInputError('sweep.r0: needs an [[external]] of kind "harmonic_cage"')
-  if sweep['r0'] is not None and sweep['liquid_fraction'] is not None:
-    raise FoamInputError('sweep: give one of r0 or liquid_fraction')
-  if sweep['batch'] and sweep['r0'] is None:
-    raise FoamInputError('sweep.batch: only an r0 sweep runs as one batch')
-  for key in ('r0', 'liquid_fraction'):
-    if isinstance(sweep[key], (int, float)):
-      sweep[key] = [sweep[key]]
-  for n, v in enumerate(sweep['r0'] or []):
-    if v < 0:
-      raise FoamInputError(f'sweep.r0[{n}]: must be >= 0, got {v}')
-  for n, v in enumerate(sweep['liquid_fraction'] or []):
-    if not 0 < v < 1:
-      raise FoamInputError(f'sweep.liquid_fraction[{n}]: must be in (0, 1), got {v}')
-  if sweep['liquid_fraction'] is not None and s['kind'] not in LIQUID_FRACTION_KINDS:
-    raise FoamInputError(f'sweep.liquid_fraction: kind "{s["kind"]}" has no liquid fraction to '
-                         f'vary (use one of {", ".join(LIQUID_FRACTION_KINDS)})')
-  if eq['float32'] and eq['force_tol'] is not None and eq['force_tol'] < 1e-6:
-    raise FoamInputError(f'equilibrate.force_tol: {eq["force_tol"]} is below what float32 '
-                         'reaches; use >= 1e-6 or float32 = false')
-  return cfg
+  def atoms(self, liquid_fraction=None, base=None):
+    return self.lattice(self._fraction(liquid_fraction), self.repeat, self.radii)
 
 
-def load(path) -> dict:
-  """Read and validate a TOML config file."""
+class FccCrystal(_Crystal, tag='fcc_crystal', kw_only=True):
+  """A periodic fcc crystal (see :class:`_Crystal`)."""
+  lattice = staticmethod(structures.fcc_crystal)
+
+
+class HcpCrystal(_Crystal, tag='hcp_crystal', kw_only=True):
+  """A periodic ideal-hcp crystal (see :class:`_Crystal`)."""
+  lattice = staticmethod(structures.hcp_crystal)
+
+
+class Random(Structure, tag='random', kw_only=True):
+  """``n_bubbles`` random, overlapping bubbles in a periodic cube at
+  ``liquid_fraction`` (required unless swept); lognormal radii of relative
+  standard deviation ``polydispersity``; the same ``seed``, the same packing."""
+  n_bubbles: Count
+  liquid_fraction: Optional[Fraction] = None
+  polydispersity: NonNegative = 0.0
+  seed: int = 0
+  varies_liquid_fraction = needs_liquid_fraction = True
+
+  def atoms(self, liquid_fraction=None, base=None):
+    return structures.random_packing(self.n_bubbles, self._fraction(liquid_fraction),
+                                     self.polydispersity, self.seed, self.radii)
+
+
+class File(Structure, tag='file', kw_only=True):
+  """A structure file read with ``ase.io.read`` (frame ``index``; radii from
+  the per-atom array ``radius``); a relative ``path`` is taken from the
+  config file's folder."""
+  path: str
+  index: int = -1
+
+  def atoms(self, liquid_fraction=None, base=None):
+    path = Path(self.path)
+    if not path.is_absolute() and base is not None:
+      path = Path(base) / path
+    return structures.read_structure(path, self.index)
+
+
+class Pair(Structure, tag='pair', kw_only=True):
+  """Two bubbles ``separation`` apart (R0) on the x axis, centred on the origin."""
+  separation: Positive = 2.0
+  radius_list = True
+
+  def __post_init__(self):
+    super().__post_init__()
+    self._check_radius_count(2)
+
+  def atoms(self, liquid_fraction=None, base=None):
+    return structures.bubble_pair(self.separation, self.radii)
+
+
+StructureKind = Union[Positions, FccCluster, HcpCluster, FccCrystal, HcpCrystal, Random, File,
+                      Pair]
+
+
+# -- [equilibrate], [sweep], [output] ------------------------------------------
+
+class Equilibrate(Params, kw_only=True):
+  """How the minimiser runs (see :meth:`foam_md.scene.Scene.equilibrate`).
+
+  Attributes:
+    method: ``"fire"``, ``"descent"`` or ``"overdamped"``.
+    force_tol: converged when the largest net force on a free bubble is
+      below it (gamma R0; default ``foam_md.precision.force_tol``).
+    max_steps: step budget; 0 evaluates the start only. chunk: steps per
+      compiled chunk.
+    dt: FIRE initial step / overdamped time step (default the model's
+      ``default_dt``); step: descent factor.
+    neighbor_list: true, false or ``"auto"``; skin: its skin (R0).
+    float32: run in single precision.
+    prerelax: relax with Durian springs before a Morse-Witten run (``"auto"``:
+      for random packings, which overlap far past the Morse-Witten range).
+  """
+  method: Literal['fire', 'descent', 'overdamped'] = 'fire'
+  force_tol: Optional[Positive] = None
+  max_steps: Annotated[int, Meta(ge=0)] = 100_000
+  chunk: Count = 500
+  dt: Optional[Positive] = None
+  step: Optional[Positive] = None
+  neighbor_list: Auto = 'auto'
+  skin: Positive = 0.2
+  float32: bool = False
+  prerelax: Auto = 'auto'
+  where = 'equilibrate'
+
+  def __post_init__(self):
+    super().__post_init__()
+    if self.float32 and self.force_tol is not None and self.force_tol < FLOAT32_FORCE_TOL_MIN:
+      raise FoamInputError(f'equilibrate.force_tol: {self.force_tol:g} is below what float32 '
+                           f'reaches; use >= {FLOAT32_FORCE_TOL_MIN:g} or float32 = false')
+
+
+class Sweep(Params, kw_only=True):
+  """One run per value of ``r0`` (the harmonic cage's; one compilation for
+  all) or of ``liquid_fraction``; ``batch`` runs all ``r0`` points at once as
+  one vmapped chunk. A single number is a sweep of one point."""
+  r0: Union[NonNegative, Annotated[list[NonNegative], Meta(min_length=1)], None] = None
+  liquid_fraction: Union[Fraction, Annotated[list[Fraction], Meta(min_length=1)], None] = None
+  batch: bool = False
+  where = 'sweep'
+
+  def __post_init__(self):
+    for name in ('r0', 'liquid_fraction'):
+      if isinstance(getattr(self, name), (int, float)):
+        msgspec.structs.force_setattr(self, name, [getattr(self, name)])
+    super().__post_init__()
+    if self.r0 is not None and self.liquid_fraction is not None:
+      raise FoamInputError('sweep: give one of r0 or liquid_fraction')
+    if self.batch and self.r0 is None:
+      raise FoamInputError('sweep.batch: only an r0 sweep runs as one batch')
+
+  @property
+  def parameter(self) -> Optional[str]:
+    """The swept key (None: no sweep)."""
+    return 'r0' if self.r0 is not None else (
+        'liquid_fraction' if self.liquid_fraction is not None else None)
+
+  @property
+  def values(self) -> list:
+    """The swept values (empty: no sweep)."""
+    return getattr(self, self.parameter) if self.parameter else []
+
+
+class Output(Params, kw_only=True):
+  """``trajectory``: write ``trajectory.extxyz``; ``frame_every``: steps
+  between its frames (default: one per chunk; it does not change the chunk)."""
+  trajectory: bool = True
+  frame_every: Optional[Count] = None
+  where = 'output'
+
+
+# -- the config ---------------------------------------------------------------
+
+class Config(Params, kw_only=True):
+  """A scene config: the model, the structure, the external terms and how
+  to run and record it (see the module docstring). A single ``[external]``
+  table counts as a list of one."""
+  model: Model
+  structure: StructureKind
+  external: Union[tuple[External, ...], HarmonicCage, Wall, Gravity] = ()
+  equilibrate: Equilibrate = msgspec.field(default_factory=Equilibrate)
+  sweep: Sweep = msgspec.field(default_factory=Sweep)
+  output: Output = msgspec.field(default_factory=Output)
+
+  def __post_init__(self):
+    super().__post_init__()
+    if isinstance(self.external, Params):
+      msgspec.structs.force_setattr(self, 'external', (self.external,))
+    s, sweep = self.structure, self.sweep
+    if sweep.liquid_fraction is not None:
+      if getattr(s, 'spacing', None) is not None:
+        raise FoamInputError('structure.spacing: give either spacing or liquid_fraction, not both')
+      if not s.varies_liquid_fraction:
+        raise FoamInputError(f'sweep.liquid_fraction: kind "{s.kind}" has no liquid fraction to '
+                             'vary (use a cluster, a crystal or a random packing)')
+    elif s.needs_liquid_fraction and s.liquid_fraction is None:
+      raise FoamInputError(f'structure.liquid_fraction: missing (needed for kind = "{s.kind}")')
+    if sweep.r0 is not None and not any(isinstance(e, HarmonicCage) for e in self.external):
+      raise FoamInputError('sweep.r0: needs an [[external]] of kind "harmonic_cage"')
+
+
+def load(path) -> Config:
+  """Read and check a TOML config file."""
   path = Path(path)
   if not path.is_file():
     raise FoamInputError(f'{path}: config file not found')
   try:
-    raw = tomllib.loads(path.read_text())
-  except tomllib.TOMLDecodeError as error:
-    raise FoamInputError(f'{path}: not valid TOML ({error})') from error
-  cfg = validate(raw)
-  cfg['source'] = str(path)
-  return cfg
+    data = path.read_bytes()
+  except OSError as error:
+    raise FoamInputError(f'{path}: cannot read ({error.strerror})') from None
+  return loads(data, source=str(path))
+
+
+def loads(data, source: str = 'config') -> Config:
+  """Decode a config from TOML text (``str`` or UTF-8 ``bytes``)."""
+  if isinstance(data, bytes):
+    try:
+      data = data.decode('utf-8')
+    except UnicodeDecodeError as error:
+      raise FoamInputError(f'{source}: not a UTF-8 text file (byte {error.start} is '
+                           f'0x{data[error.start]:02x})') from None
+  try:
+    return msgspec.toml.decode(data, type=Config)
+  except msgspec.ValidationError as error:
+    # msgspec names the path but not the value: read it from the plain TOML
+    raise FoamInputError(message(error, Config, tomllib.loads(data))) from None
+  except msgspec.DecodeError as error:
+    raise FoamInputError(f'{source}: not valid TOML ({error})'.replace('\n', ' ')) from None

@@ -11,13 +11,12 @@ potentials.
 """
 from typing import Annotated, Callable
 
-import numpy as np
 import jax.numpy as jnp
 from jax_md import space as jmd_space
 from msgspec import Meta
 
 from foam_md.interaction import Interaction, stateless
-from foam_md.schema import Params, check_vector
+from foam_md.schema import Params, check_nonzero
 
 Vector = tuple[float, float, float]
 
@@ -77,10 +76,6 @@ class HarmonicCage(Params, tag='harmonic_cage', tag_field='kind', kw_only=True):
   k: Annotated[float, Meta(gt=0)] = 1.0
   center: Vector = (0., 0., 0.)
 
-  def __post_init__(self):
-    super().__post_init__()
-    check_vector(f'{self.where}.center', self.center)
-
   def build(self, space, radii) -> Interaction:
     return stateless(harmonic_cage(space.displacement, self.center, self.r0, self.k))
 
@@ -92,7 +87,7 @@ class Gravity(Params, tag='gravity', tag_field='kind', kw_only=True):
 
   def __post_init__(self):
     super().__post_init__()
-    check_vector(f'{self.where}.up', self.up, nonzero=True)
+    check_nonzero(f'{self.where}.up', self.up)
 
   def build(self, space, radii) -> Interaction:
     return stateless(gravity(radii, self.bond_number, self.up))

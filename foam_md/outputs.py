@@ -1,6 +1,7 @@
 """Run outputs: extended XYZ trajectory, history CSV, results JSON.
 
-A run directory holds ``trajectory.extxyz`` (one frame per logged chunk:
+A run directory holds ``trajectory.extxyz`` (the start, a frame every
+``[output] frame_every`` steps and at each chunk's end, or one per sweep point:
 positions, per-atom ``radius``, ``forces`` and ``fixed``; frame info ``step``,
 ``energy`` (as calculator result), ``max_force``; readable by ``ase.io.read(path, index=':')`` and by
 OVITO), ``history.csv`` (``step,max_force,mean_force,energy`` per step, energy
@@ -63,6 +64,12 @@ class TrajectoryWriter:
     atoms.calc = SinglePointCalculator(atoms, energy=float(energy), forces=forces)
     ase.io.write(self.path, atoms, format='extxyz', append=self.frames > 0)
     self.frames += 1
+
+  def write_frames(self, frames) -> None:
+    """Append :class:`~foam_md.equilibrate.Frame` records (``step``,
+    ``position``, ``force``, ``energy``), e.g. those of a run's report."""
+    for frame in frames:
+      self.write(frame.step, frame.position, frame.force, frame.energy)
 
 
 def write_history(path, history) -> None:

@@ -13,7 +13,7 @@ states for the analysis (:mod:`foam_md.analysis`).
     report = scene.analyse(result.position)     # an Analysis; .to_json()
 """
 import dataclasses
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree

@@ -14,7 +14,7 @@ import numpy as np
 import jax.numpy as jnp
 
 from foam_md.errors import FoamInputError
-from foam_md.schema import Params, check_number, check_vector
+from foam_md.schema import Params, check_nonzero
 
 
 class Wall(Params, tag='wall', tag_field='kind'):
@@ -24,11 +24,10 @@ class Wall(Params, tag='wall', tag_field='kind'):
   offset: float = 0.0
 
   def __post_init__(self):
-    check_vector(f'{self.where}.normal', self.normal, nonzero=True)
-    check_number(f'{self.where}.offset', self.offset)
+    super().__post_init__()
+    check_nonzero(f'{self.where}.normal', self.normal)
     n = np.asarray(self.normal, dtype=np.float64)
     msgspec.structs.force_setattr(self, 'normal', tuple(float(x) for x in n / np.linalg.norm(n)))
-    msgspec.structs.force_setattr(self, 'offset', float(self.offset))
 
 
 def wall_arrays(walls: Sequence[Wall]):

@@ -3,7 +3,6 @@ non-zero exit, nothing is overwritten without --force, and runs end to end."""
 import json
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -221,7 +220,7 @@ def test_batched_r0_sweep_matches_the_sequential_sweep(tmp_path):
   text = PAIR + '\n[sweep]\nr0 = [0.5, 0.8, 0.95]\n'
   runs = {}
   for batch in (False, True):
-    cfg = config.validate(tomllib.loads(text + f'batch = {str(batch).lower()}\n'))
+    cfg = config.loads(text + f'batch = {str(batch).lower()}\n')
     runs[batch] = run_config(cfg, tmp_path / f'batch_{batch}', log=lambda *_: None)
   for a, b, r0 in zip(runs[False]['sweep'], runs[True]['sweep'], (0.5, 0.8, 0.95)):
     assert a['converged'] and b['converged'] and a['steps'] == b['steps']

@@ -1,0 +1,177 @@
+"""Configs as typed data: every shipped config decodes, defaults are the
+documented ones, every error is one line naming the key, the same structs
+serve TOML and Python, and [output] frame_every records frames without
+changing the chunk length."""
+import json
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+import ase.io
+
+from foam_md import cli, config
+from foam_md.config import Config, Equilibrate, FccCluster, Output, Pair, Sweep
+from foam_md.errors import FoamInputError
+from foam_md.external import Gravity, HarmonicCage
+from foam_md.models import Durian, MorseWitten
+from foam_md.walls import Wall
+
+CONFIGS = Path(__file__).resolve().parent.parent / 'configs'
+MINIMAL = '[model]\nname = "durian"\n[structure]\nkind = "pair"\n'
+PAIR = MINIMAL + '[[external]]\nkind = "harmonic_cage"\nr0 = 0.7\n'
+
+
+@pytest.mark.parametrize('path', sorted(CONFIGS.glob('*.toml')), ids=lambda p: p.stem)
+def test_every_shipped_config_decodes_and_round_trips(path):
+  cfg = config.load(path)
+  assert isinstance(cfg, Config)
+  # what results.json records decodes back to the same config
+  assert msgspec.convert(msgspec.to_builtins(cfg), Config) == cfg
+
+
+def test_defaults_are_the_documented_ones():
+  cfg = config.loads(MINIMAL)
+  assert cfg.model == Durian() and (cfg.model.k, cfg.model.alpha) == (0.5, 2.0)
+  assert cfg.model.force_threshold == 0.5
+  assert cfg.structure == Pair() and (cfg.structure.separation, cfg.structure.radii) == (2.0, 1.0)
+  assert (cfg.structure.fixed, cfg.structure.displace) == (None, None)
+  assert cfg.external == ()
+  assert cfg.equilibrate == Equilibrate(
+      method='fire', force_tol=None, max_steps=100_000, chunk=500, dt=None, step=None,
+      neighbor_list='auto', skin=0.2, float32=False, prerelax='auto')
+  assert cfg.sweep == Sweep(r0=None, liquid_fraction=None, batch=False)
+  assert cfg.sweep.parameter is None and cfg.sweep.values == []
+  assert cfg.output == Output(trajectory=True, frame_every=None)
+  mw = MorseWitten()
+  assert (mw.margin, mw.tol, mw.max_iterations, mw.force_threshold, mw.step_tol) == (
+      0.2, None, 50, 0.5, 1e-3)
+  assert (HarmonicCage().r0, HarmonicCage().k, HarmonicCage().center) == (1.0, 1.0, (0, 0, 0))
+  assert Wall((0., 0., 2.)).offset == 0.0 and Wall((0., 0., 2.)).normal == (0., 0., 1.)
+  assert Gravity(bond_number=0.1).up == (0., 0., 1.)
+  kinds = {'fcc_cluster': {'shells': 1, 'n_bubbles': None, 'spacing': None},
+           'fcc_crystal': {'repeat': (1, 1, 1)},
+           'random': {'polydispersity': 0.0, 'seed': 0},
+           'file': {'index': -1}}
+  extra = {'fcc_crystal': 'liquid_fraction = 0.2\n',
+           'random': 'n_bubbles = 4\nliquid_fraction = 0.3\n', 'file': 'path = "x.extxyz"\n'}
+  for kind, defaults in kinds.items():
+    s = config.loads(MINIMAL.replace('"pair"', f'"{kind}"\n' + extra.get(kind, ''))).structure
+    assert {key: getattr(s, key) for key in defaults} == defaults, kind
+  # a cluster given neither spacing nor liquid fraction is built at 0.2
+  np.testing.assert_array_equal(FccCluster().build().positions,
+                                FccCluster(liquid_fraction=0.2).build().positions)
+
+
+def test_a_toml_integer_reaches_the_run_as_a_float(tmp_path):
+  cfg = config.loads(PAIR + '[equilibrate]\ndt = 1\nskin = 1\n')
+  assert type(cfg.equilibrate.dt) is float and type(cfg.equilibrate.skin) is float
+  assert type(Equilibrate(dt=1).dt) is float  # the same from Python
+  from foam_md.runner import run_config
+  results = run_config(cfg, tmp_path / 'run', log=lambda *_: None)
+  assert type(results['config']['equilibrate']['dt']) is float
+
+
+ERRORS = [
+    ('unknown key', MINIMAL + 'radius = 2.0\n',
+     'structure.radius: unknown key (known: radii, fixed, displace, separation)'),
+    ('unknown table', MINIMAL + '[solver]\nx = 1\n', 'solver: unknown table'),
+    ('missing table', '[structure]\nkind = "pair"\n', '[model]: missing table'),
+    ('missing tag', '[model]\n[structure]\nkind = "pair"\n', 'model.name: missing'),
+    ('missing key', MINIMAL.replace('"pair"', '"random"\nliquid_fraction = 0.3'),
+     'structure.n_bubbles: missing (needed for kind = "random")'),
+    ('missing key of an external', MINIMAL + '[[external]]\nkind = "gravity"\n',
+     'external[0].bond_number: missing (needed for kind = "gravity")'),
+    ('wrong type', MINIMAL + '[equilibrate]\nchunk = 2.5\n',
+     'equilibrate.chunk: expected an integer, got 2.5'),
+    ('wrong type of a table', 'sweep = 3\n' + MINIMAL, 'sweep: expected a table, got 3'),
+    ('out of range', MINIMAL.replace('"durian"', '"durian"\nk = -1'),
+     'model.k: must be > 0, got -1'),
+    ('out of range in a list', PAIR + '[sweep]\nliquid_fraction = [0.2, 1.5]\n',
+     'sweep.liquid_fraction[1]: must be < 1, got 1.5'),
+    ('not finite', PAIR.replace('r0 = 0.7', 'r0 = 0.7\ncenter = [0.0, inf, 0.0]'),
+     'external[0].center[1]: expected a finite number, got inf'),
+    ('wrong length', MINIMAL.replace('"pair"', '"fcc_crystal"\nliquid_fraction = 0.2\n'
+                                     'repeat = [2, 2]'),
+     'structure.repeat: expected a list of length 3, got [2, 2]'),
+    ('unknown tag', MINIMAL.replace('"pair"', '"bcc_crystal"'),
+     "structure.kind: unknown value 'bcc_crystal' (use one of positions, fcc_cluster"),
+    ('unknown value', MINIMAL + '[equilibrate]\nneighbor_list = "yes"\n',
+     "equilibrate.neighbor_list: unknown value 'yes' (use one of true, false, auto)"),
+    ('key of another model', MINIMAL.replace('"durian"', '"durian"\nmargin = 0.1'),
+     'model.margin: not a key of model "durian" (use alpha, force_threshold, k)'),
+    ('rule of a struct', MINIMAL + '[[external]]\nkind = "wall"\nnormal = [0.0, 0.0, 0.0]\n',
+     'external[0].normal: must not be the zero vector'),
+    ('rule across tables', MINIMAL + '[sweep]\nr0 = [0.5]\n',
+     'sweep.r0: needs an [[external]] of kind "harmonic_cage"'),
+    ('radii list of a lattice', MINIMAL.replace('"pair"', '"fcc_cluster"\nradii = [1.0, 1.0]'),
+     'structure.radii: a list of radii needs kind = "positions" or "pair", not "fcc_cluster"'),
+    ('radii count', MINIMAL + 'radii = [1.0, 1.0, 1.0]\n',
+     'structure.radii: 3 radii for 2 bubbles'),
+    ('bad TOML', '[model\n', 'scene.toml: not valid TOML'),
+]
+
+
+@pytest.mark.parametrize('text,message', [e[1:] for e in ERRORS], ids=[e[0] for e in ERRORS])
+def test_each_error_is_one_line_naming_the_key(tmp_path, text, message):
+  path = tmp_path / 'scene.toml'
+  path.write_text(text)
+  with pytest.raises(FoamInputError) as error:
+    config.load(path)
+  assert message in str(error.value) and '\n' not in str(error.value)
+
+
+def test_a_binary_file_is_one_line(tmp_path, capsys):
+  path = tmp_path / 'scene.toml'
+  path.write_bytes(b'\x89PNG\r\n\x1a\n\x00\x00')
+  assert cli.main(['run', str(path), '--out', str(tmp_path / 'run')]) == 2
+  err = capsys.readouterr().err
+  assert err.strip() == f'foam-md: error: {path}: not a UTF-8 text file (byte 0 is 0x89)'
+  assert not (tmp_path / 'run').exists()
+
+
+def test_the_same_structs_serve_toml_and_python():
+  with pytest.raises(FoamInputError, match=r'^morse_witten\.margin: must be >= 0, got -1$'):
+    MorseWitten(margin=-1)
+  with pytest.raises(FoamInputError, match=r'^model\.margin: must be >= 0, got -1$'):
+    config.loads(MINIMAL.replace('"durian"', '"morse_witten"\nmargin = -1'))
+  with pytest.raises(FoamInputError, match=r'^sweep\.r0\[1\]: must be >= 0, got -1$'):
+    Sweep(r0=[0.5, -1])
+  with pytest.raises(FoamInputError, match=r"^equilibrate\.method: unknown value 'bfgs'"):
+    Equilibrate(method='bfgs')
+  built = Config(model=Durian(), structure=Pair(), external=[HarmonicCage(r0=0.7)],
+                 sweep=Sweep(r0=0.5))
+  assert built == config.loads(PAIR + '[sweep]\nr0 = 0.5\n')
+  assert built.external == (HarmonicCage(r0=0.7),) and built.sweep.r0 == [0.5]
+
+
+def test_frame_every_records_frames_without_changing_the_chunk(tmp_path, capsys):
+  path = tmp_path / 'scene.toml'
+  path.write_text(PAIR + '[equilibrate]\nforce_tol = 1e-12\nchunk = 20\n'
+                  '[output]\nframe_every = 5\n')
+  out = tmp_path / 'run'
+  assert cli.main(['run', str(path), '--out', str(out), '--quiet']) == 0
+  steps = json.loads((out / 'results.json').read_text())['steps']
+  assert steps > 40
+  frames = [a.info['step'] for a in ase.io.read(out / 'trajectory.extxyz', index=':')]
+  expected = list(range(0, steps + 1, 5))
+  assert frames == expected + ([steps] if steps % 5 else [])
+  # energies are evaluated at each chunk's end: the chunks are 20 steps long
+  history = np.genfromtxt(out / 'history.csv', delimiter=',', names=True)
+  logged = history['step'][np.isfinite(history['energy'])].astype(int).tolist()
+  assert logged == list(range(0, steps, 20)) + [steps]
+
+
+def test_an_evaluation_exits_0_and_says_so(tmp_path, capsys):
+  path = tmp_path / 'scene.toml'
+  path.write_text(PAIR + '[equilibrate]\nmax_steps = 0\n')
+  assert cli.main(['run', str(path), '--out', str(tmp_path / 'run')]) == 0
+  out = capsys.readouterr().out
+  assert 'durian, 2 bubbles: evaluated, max force' in out and 'NOT converged' not in out
+  results = json.loads((tmp_path / 'run' / 'results.json').read_text())
+  assert results['steps'] == 0 and not results['converged'] and results['valid']
+  assert results['config_path'] == str(path) and results['config']['equilibrate']['max_steps'] == 0
+  # a run that stops short of converging is a failure
+  path.write_text(PAIR + '[equilibrate]\nmax_steps = 3\n')
+  assert cli.main(['run', str(path), '--out', str(tmp_path / 'short')]) == 1
+  assert 'NOT converged in 3 steps' in capsys.readouterr().out
