@@ -70,15 +70,21 @@ def two_plates(h, R=1.):
   ``E = (f^2/4pi) (ln(8 pi R/f) - 1/2)`` and ``dE/dh = -2f``.
 
   Args:
-    h: half the plate distance, ``R - 2R/e <= h < R`` (R0).
+    h: half the plate distance, ``h >= R - 2R/e`` (R0); plates that do not
+      touch the sphere (``h >= R``) press with no force.
     R: bubble radius (R0).
 
   Returns:
     `Plates` (force, energy, energy_slope).
   """
-  x = h - R
-  f = np.real(4. * PI * x / lambertw(x / (2. * R), -1))
-  return Plates(f, f ** 2 / (4. * PI) * (np.log(8. * PI * R / f) - 0.5), -2. * f)
+  x = np.minimum(np.asarray(h, float) - R, 0.)
+  pressed = x < 0
+  # W_{-1}(0) is -inf (f = 0): evaluate the pressed plates only
+  safe = np.where(pressed, x, -R)
+  f = np.where(pressed, np.real(4. * PI * safe / lambertw(safe / (2. * R), -1)), 0.)
+  energy = np.where(pressed, f ** 2 / (4. * PI) * (np.log(8. * PI * R / np.where(pressed, f, 1.))
+                                                   - 0.5), 0.)
+  return Plates(f[()], energy[()], -2. * f[()])
 
 
 class Cage(NamedTuple):

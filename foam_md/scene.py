@@ -185,7 +185,9 @@ class Scene:
       self._compiled.add(eq)
     observers = list(observers)
     if self.parts.range_limited:
-      observers.append(Observer(lambda report: self._left_range(
+      # checked after each chunk, not at the start: the minimiser may bring
+      # a start outside the range into it
+      observers.append(Observer(lambda report: None if report.steps == 0 else self._left_range(
           report.position, self._analysis_list(report.neighbor), energy_kwargs)))
     result = eq.run(R, max_steps, observers=observers, progress=progress, **energy_kwargs)
     return dataclasses.replace(result, neighbor=self._analysis_list(result.neighbor))

@@ -49,38 +49,44 @@ def run_all(quick, float32=False):
   jax.config.update('jax_enable_x64', not float32)
   import jax.numpy as jnp
   from foam_md import structures
-  from foam_md.scene import HarmonicCage, Model, Scene
+  from foam_md.external import HarmonicCage
+  from foam_md.models import Durian, MorseWitten
+  from foam_md.morse_witten import morse_witten
+  from foam_md.scene import Scene
+  from foam_md.space import periodic_space
   rows = []
   label = 'float32' if float32 else 'float64'
   # --- Morse-Witten solve tolerance and iterations: fcc crystal energy
   e_ref = analytic.fcc(0.2).energy
   R, radii, box = structures.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
+  Rj = jnp.asarray(R)
+
+  def solve(model):
+    """The contact solve alone (as a scene of ``model`` makes it), its best
+    time and its fcc energy per bubble."""
+    _, solve_fn = morse_witten(periodic_space(box).displacement, radii, margin=model.margin,
+                               tol=model.tol, max_iterations=model.max_iterations)
+    solve_fn = jax.jit(solve_fn)
+    t, sol = _time(lambda: jax.block_until_ready(solve_fn(Rj)))
+    return t, sol, float(jnp.sum(sol.bubble_energy)) / len(R)
   tols = [1e-4, 1e-6, 1e-8, 1e-10, 1e-12] if not float32 else [1e-3, 1e-4, 1e-5, 1e-6]
   if quick:
     tols = tols[::2]
   default_tol = 1e-5 if float32 else 1e-12
   for tol in tols:
-    scene = Scene(R, radii, box, Model('morse_witten', tol=tol))
-    solve = jax.jit(lambda R: scene._solve(R, None))
-    Rj = jnp.asarray(R)
-    t, sol = _time(lambda: jax.block_until_ready(solve(Rj)))
-    e = float(jnp.sum(sol.bubble_energy)) / len(R)
+    t, sol, e = solve(MorseWitten(tol=tol))
     rows.append(dict(knob='MW solve tol', setting=f'{tol:g}', dtype=label, time_s=t,
                      error=abs(e - e_ref) / e_ref, error_kind='rel. fcc energy',
                      default=tol == default_tol, note=f'{int(sol.iterations)} Newton its'))
   for its in ([1, 2, 3, 5, 50] if not quick else [2, 50]):
-    scene = Scene(R, radii, box, Model('morse_witten', max_iterations=its))
-    solve = jax.jit(lambda R: scene._solve(R, None))
-    Rj = jnp.asarray(R)
-    t, sol = _time(lambda: jax.block_until_ready(solve(Rj)))
-    e = float(jnp.sum(sol.bubble_energy)) / len(R)
+    t, sol, e = solve(MorseWitten(max_iterations=its))
     rows.append(dict(knob='MW Newton iterations', setting=str(its), dtype=label, time_s=t,
                      error=abs(e - e_ref) / e_ref, error_kind='rel. fcc energy',
                      default=its == 50, note=f'valid={bool(sol.valid)}'))
   # --- equilibration force tolerance, minimiser: two bubbles in the cage
   r_ref = analytic.morse_witten_cage(0.9).position
   pair = structures.bubble_pair(2.0).positions
-  scene = Scene(pair, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=0.9)])
+  scene = Scene(pair, 1.0, model=MorseWitten(), externals=[HarmonicCage(r0=0.9)])
   ftols = [1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12] if not float32 else [1e-2, 1e-3, 1e-4, 1e-5]
   if quick:
     ftols = ftols[::2]
@@ -105,9 +111,9 @@ def run_all(quick, float32=False):
   R, radii, box = structures.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
   R = R + np.random.default_rng(1).normal(scale=0.02, size=R.shape)
   for step_tol in ([0., 1e-3, 1e-1] if quick else [0., 1e-4, 1e-3, 1e-2, 1e-1]):
-    scene = Scene(R, radii, box, Model('morse_witten', step_tol=step_tol))
+    scene = Scene(R, radii, box, MorseWitten(step_tol=step_tol))
     t, res = _time(lambda: scene.equilibrate(), repeat=1 if quick else 2)
-    e = scene.analyse(res.position)['energy']['contacts'] / len(R)
+    e = scene.analyse(res.position).energy['contacts'] / len(R)
     rows.append(dict(knob='MW step_tol', setting=f'{step_tol:g}', dtype=label, time_s=t,
                      error=abs(e - e_ref) / e_ref, error_kind='rel. fcc energy after relaxing',
                      default=step_tol == 1e-3,
@@ -115,9 +121,9 @@ def run_all(quick, float32=False):
   # --- neighbour-list skin: Durian random packing
   n = 300 if quick else 1000
   R, radii, box = structures.to_arrays(structures.random_packing(n, 0.2, 0.1, seed=3))
-  tight = Scene(R, radii, box, Model('durian')).equilibrate(force_tol=1e-12, max_steps=200000)
+  tight = Scene(R, radii, box, Durian()).equilibrate(force_tol=1e-12, max_steps=200000)
   for skin in ([0.05, 0.2, 0.8] if quick else [0.05, 0.1, 0.2, 0.4, 0.8]):
-    sc = Scene(R, radii, box, Model('durian'), skin=skin)
+    sc = Scene(R, radii, box, Durian(), skin=skin)
     t, res = _time(lambda: sc.equilibrate(force_tol=1e-8, max_steps=200000), repeat=1)
     rows.append(dict(knob='skin', setting=f'{skin:g}', dtype=label, time_s=t,
                      error=abs(res.energy - tight.energy) / abs(tight.energy),

@@ -51,6 +51,18 @@ def compiled_bytes(jitted, *args):
     return None
 
 
+def make_model(name):
+  """The model of a table's name: ``'durian'`` or ``'morse_witten'`` (defaults)."""
+  from foam_md.models import Durian, MorseWitten
+  return {'durian': Durian, 'morse_witten': MorseWitten}[name]()
+
+
+def gradient(interaction):
+  """Jitted ``(R, neighbor, state) -> (dE/dR, next state)`` of an Interaction."""
+  import jax
+  return jax.jit(jax.grad(lambda R, nbr, state: interaction.apply(R, state, nbr), has_aux=True))
+
+
 # ----------------------------------------------------------------- one size
 def measure(n, label, R, radii, box, fixed, models, relax_s):
   """Force evaluation, minimiser step, compile time and memory per model."""
@@ -58,15 +70,17 @@ def measure(n, label, R, radii, box, fixed, models, relax_s):
   import numpy as np
   import jax.numpy as jnp
   from foam_md.equilibrate import Equilibrator
-  from foam_md.scene import Model, Scene
+  from foam_md.interaction import stateless
+  from foam_md.neighbors import NeighborPolicy
+  from foam_md.scene import Scene
   for name in models:
     # Morse-Witten steps cost 10-100 times more: fewer of them
     steps = 20 if len(R) <= 10_000 and (name != 'morse_witten' or len(R) < 1000) else 5
     row = dict(n=n, liquid_fraction=label, model=name, relax_s=relax_s)
     if name == 'jax_md':
       from jax_md import energy as jmd_energy
-      base = Scene(R, radii, box, Model('durian'))
-      kw, side = base._neighbor_kwargs()
+      base = Scene(R, radii, box, make_model('durian'))
+      policy = NeighborPolicy.for_space(base.space, base.cutoff, base.skin)
       # radii binned into 16 species: sigma_ab = R_a + R_b and epsilon_ab =
       # k sigma_ab^2 make (eps/2)(1 - r/sigma)^2 = (k/2) delta^2, Durian's
       # energy up to the binning, so both runs move (and rebuild) alike
@@ -76,55 +90,62 @@ def measure(n, label, R, radii, box, fixed, models, relax_s):
                          for s in range(16)])
       sigma = centre[:, None] + centre[None, :]
       neighbor_fn, energy = jmd_energy.soft_sphere_neighbor_list(
-          base.space.displacement, side, species=jnp.asarray(species), sigma=jnp.asarray(sigma),
-          epsilon=jnp.asarray(0.5 * sigma ** 2), alpha=2.0, **kw)
-      eq = Equilibrator(energy, base.space.shift, radii, None, chunk=steps,
+          base.space.displacement, policy.box, species=jnp.asarray(species),
+          sigma=jnp.asarray(sigma), epsilon=jnp.asarray(0.5 * sigma ** 2), alpha=2.0,
+          **policy.kwargs)
+      plain = stateless(energy, uses_neighbor=True)
+      eq = Equilibrator(plain, base.space.shift, radii, None, chunk=steps,
                         neighbor_fn=neighbor_fn, force_tol=1e-30)
     else:
-      scene = Scene(R, radii, box, Model(name), fixed=fixed)
-      eq = scene.equilibrator(chunk=steps, force_tol=1e-30,
-                              dt=0.05 if name == 'morse_witten' else None)
+      # (the equilibrator's dt is the model's default_dt: 0.1 Durian, 0.05 Morse-Witten)
+      scene = Scene(R, radii, box, make_model(name), fixed=fixed)
+      eq = scene.equilibrator(chunk=steps, force_tol=1e-30)
       neighbor_fn = scene.neighbor_fn
-      energy = scene.energy_fn if neighbor_fn is not None else (
-          lambda R, nbr, **kw: scene.energy_fn(R, None, **kw))
+      # the complete energy, every evaluation from scratch
+      plain = stateless(scene.energy_fn, uses_neighbor=True)
     Rj = jnp.asarray(R)
     t = time.perf_counter()
     nbr = neighbor_fn.allocate(Rj) if neighbor_fn is not None else None
     row['allocate_s'] = time.perf_counter() - t
-    grad = jax.jit(jax.grad(energy))
-    row['force_compile_s'], row['force_s'] = timed(grad, Rj, nbr, repeat=3 if len(R) < 50_000 else 1)
+    row['force_compile_s'], row['force_s'] = timed(gradient(plain), Rj, nbr, plain.init(),
+                                                   repeat=3 if len(R) < 50_000 else 1)
     if name == 'morse_witten':
-      # warm: the contact solve starts from the forces at a nearby state
-      init_state, e_state = scene.energy_fn.warm_start
-      g_state = jax.jit(jax.grad(lambda R, nb, s: e_state(R, nb, s), has_aux=True))
-      _, st = g_state(Rj, nbr, init_state(Rj, nbr))
+      # warm: the scene's stateful energy, whose contact solve starts from
+      # the forces at a nearby state
+      warm = scene.parts.minimised
+      warm_gradient = gradient(warm)
+      _, st = warm_gradient(Rj, nbr, warm.init(Rj, nbr))
       R2 = Rj + 1e-4 * jax.random.normal(jax.random.PRNGKey(0), Rj.shape)
-      _, row['force_warm_s'] = timed(lambda: g_state(R2, nbr, st), repeat=1)
-      sol = jax.jit(scene._solve)(Rj, nbr)
+      _, row['force_warm_s'] = timed(lambda: warm_gradient(R2, nbr, st), repeat=1)
+      sol = scene.evaluate(Rj, nbr).report
       row['valid'] = bool(sol.valid)
       row['newton_from_scratch'] = int(sol.iterations)
       row['max_contact_force'] = float(np.max(np.asarray(sol.force)))
-    # minimiser steps: one compiled chunk of `steps` FIRE steps (the first
-    # call compiles; then the best of 3 runs of the same chunk)
+    # minimiser steps: one compiled chunk of `steps` FIRE steps (the best of
+    # 3 runs of the same chunk). A run's start (the force where the bubbles
+    # stand) is the first iteration of the chunk program: a chunk of 0 steps
+    # from a fresh state compiles it and evaluates the start (init_compile_s
+    # holds the compile; chunk_compile_s, what the first chunk adds, is ~0)
     kwargs = {}
     t = time.perf_counter()
-    state, _, _ = eq._init(Rj, nbr, eq._new_warm(Rj, nbr), kwargs)
+    fresh = eq._fresh(Rj, eq.interaction.init(Rj, nbr))
+    state = eq._run_chunk(fresh, nbr, 0, 0, kwargs)[0]
     jax.block_until_ready(state)
     row['init_compile_s'] = time.perf_counter() - t
     t = time.perf_counter()
-    out = eq._run_chunk(state, nbr, steps, kwargs)
+    out = eq._run_chunk(state, nbr, steps, 0, kwargs)
     jax.block_until_ready(out)
     first = time.perf_counter() - t
     run = float('inf')
     for _ in range(3 if len(R) <= 10_000 else 1):
       t = time.perf_counter()
-      out = eq._run_chunk(state, nbr, steps, kwargs)
+      out = eq._run_chunk(state, nbr, steps, 0, kwargs)
       jax.block_until_ready(out)
       run = min(run, time.perf_counter() - t)
     row['steps'] = int(out[2])
     row['step_s'] = run / max(int(out[2]), 1)
     row['chunk_compile_s'] = max(first - run, 0.)
-    row['chunk_bytes'] = compiled_bytes(eq._run_chunk, state, nbr, steps, kwargs)
+    row['chunk_bytes'] = compiled_bytes(eq._run_chunk, state, nbr, steps, 0, kwargs)
     row['nbr_capacity'] = None if nbr is None else int(nbr.idx.shape[-1])
     print(json.dumps(row), flush=True)
 
@@ -134,7 +155,7 @@ def worker(n, quick, models):
   jax.config.update('jax_enable_x64', True)
   import numpy as np
   from foam_md import structures
-  from foam_md.scene import Model, Scene
+  from foam_md.scene import Scene
   if n == 13:
     atoms = structures.fcc_cluster(0.2)
     R, radii, _ = structures.to_arrays(atoms)
@@ -151,7 +172,7 @@ def worker(n, quick, models):
       # a bounded Durian relaxation, so that the Morse-Witten model has a
       # solution; a wide skin, because a jax-md cell-list rebuild costs ~30 us
       # per bubble here and a random start moves every bubble
-      durian = Scene(R, radii, box, Model('durian'), skin=1.0)
+      durian = Scene(R, radii, box, make_model('durian'), skin=1.0)
       t = time.perf_counter()
       res = durian.equilibrate(max_steps=relax_steps, chunk=500, force_tol=1e-6)
       relax_s = time.perf_counter() - t
@@ -276,42 +297,46 @@ def savings(quick):
   jax.config.update('jax_enable_x64', True)
   import numpy as np
   from foam_md import structures
-  from foam_md.scene import Gravity, HarmonicCage, Model, Scene
+  from foam_md.external import Gravity, HarmonicCage
+  from foam_md.interaction import stateless
+  from foam_md.scene import Scene
   out = []
   cell = structures.fcc_cluster(0.2).positions.copy()
   cell[0] += [0.08, 0.05, -0.03]
 
-  def eq_step_time(eq, R, steps=200, warm_steps=None, on_chunk=None, **kw):
+  def eq_step_time(eq, R, steps=200, warm_steps=None, observers=(), **kw):
     for _ in range(2):  # compile the chunk, then the list update of a second run
       eq.run(R, max_steps=warm_steps or steps, **kw)
     t = time.perf_counter()
-    r = eq.run(R, max_steps=steps, on_chunk=on_chunk, **kw)
+    r = eq.run(R, max_steps=steps, observers=observers, **kw)
     return (time.perf_counter() - t) / max(r.steps, 1)
 
-  def step_time(scene, steps=200, chunk=None, on_chunk=None, **kw):
-    return eq_step_time(scene.equilibrator(chunk=chunk or steps, force_tol=1e-30),
-                        scene.positions, steps, min(steps, chunk or steps), on_chunk, **kw)
+  def step_time(scene, steps=200, chunk=None, record_every=None, observers=(), **kw):
+    # dt 0.1 for both models, as these rows have always been measured
+    eq = scene.equilibrator(chunk=chunk or steps, force_tol=1e-30, dt=0.1,
+                            record_every=record_every)
+    return eq_step_time(eq, scene.positions, steps, min(steps, chunk or steps), observers, **kw)
 
   for model in ('durian', 'morse_witten'):
-    m = Model(model)
+    m = make_model(model)
     a = step_time(Scene(cell, 1.0, model=m, fixed='outer', neighbor_list=False))
     b = step_time(Scene(cell, 1.0, model=m, fixed='outer', neighbor_list=True))
     out.append(dict(saving=f'all pairs instead of a neighbour list, 13-cell {model}',
                     with_s=a, without_s=b))
   box = np.eye(3) * 40.
-  a = step_time(Scene(cell, 1.0, model=Model('durian'), fixed='outer'))
-  b = step_time(Scene(cell + 20., 1.0, box, model=Model('durian'), fixed='outer'))
+  a = step_time(Scene(cell, 1.0, model=make_model('durian'), fixed='outer'))
+  b = step_time(Scene(cell + 20., 1.0, box, model=make_model('durian'), fixed='outer'))
   out.append(dict(saving='free space instead of a (large) periodic box, 13-cell durian',
                   with_s=a, without_s=b))
-  a = step_time(Scene(cell, 1.0, model=Model('durian'), fixed='outer'))
-  b = step_time(Scene(cell, 1.0, model=Model('durian'), fixed='outer',
-                      externals=[Gravity(0.0), HarmonicCage(r0=100.)]))
+  a = step_time(Scene(cell, 1.0, model=make_model('durian'), fixed='outer'))
+  b = step_time(Scene(cell, 1.0, model=make_model('durian'), fixed='outer',
+                      externals=[Gravity(bond_number=0.0), HarmonicCage(r0=100.)]))
   out.append(dict(saving='no undeclared external terms (vs zero gravity + inert cage), 13-cell durian',
                   with_s=a, without_s=b))
   # fixed bubbles: the free mask zeroes rows after the gradient; measure what
   # moving every bubble (no mask) costs in steps to converge instead
-  s_fixed = Scene(cell, 1.0, model=Model('morse_witten'), fixed='outer')
-  s_free = Scene(cell, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=2.5)])
+  s_fixed = Scene(cell, 1.0, model=make_model('morse_witten'), fixed='outer')
+  s_free = Scene(cell, 1.0, model=make_model('morse_witten'), externals=[HarmonicCage(r0=2.5)])
   a = step_time(s_fixed)
   b = step_time(s_free)
   out.append(dict(saving='fixed cage (12 bubbles held) vs all 13 free in a cage, 13-cell morse_witten, per step',
@@ -322,15 +347,14 @@ def savings(quick):
 
   slab_n = 1000 if not quick else 300
   slab_R, slab_radii, slab_box = structures.to_arrays(structures.random_packing(slab_n, 0.2, 0.1, seed=2))
-  slab_R = np.asarray(Scene(slab_R, slab_radii, slab_box, Model('durian')).equilibrate(
+  slab_R = np.asarray(Scene(slab_R, slab_radii, slab_box, make_model('durian')).equilibrate(
       max_steps=300, force_tol=1e-6).position)
   slab_fixed = slab_R[:, 2] % slab_box[2, 2] < 0.75 * slab_box[2, 2]
-  for label, sc in (('13-cell durian, 12 of 13 fixed', Scene(cell, 1.0, model=Model('durian'), fixed='outer')),
+  for label, sc in (('13-cell durian, 12 of 13 fixed', Scene(cell, 1.0, model=make_model('durian'), fixed='outer')),
                     (f'N={slab_n} durian periodic, 3/4 fixed (a slab)',
-                     Scene(slab_R, slab_radii, slab_box, Model('durian'), fixed=slab_fixed))):
+                     Scene(slab_R, slab_radii, slab_box, make_model('durian'), fixed=slab_fixed))):
     a = step_time(sc)
-    full = (lambda R, nbr, **kw: sc.energy_fn(R, nbr, **kw)) if sc.neighbor_fn else (
-        lambda R, **kw: sc.energy_fn(R, None, **kw))
+    full = stateless(sc.energy_fn, uses_neighbor=True)
     b = eq_step_time(Equilibrator(full, sc.space.shift, sc.radii, sc.free, force_tol=1e-30,
                                   chunk=200, neighbor_fn=sc.neighbor_fn, dt=0.1), sc.positions)
     out.append(dict(saving=f'pairs of two fixed bubbles left out, {label}, per step',
@@ -338,23 +362,25 @@ def savings(quick):
   n = 1000 if not quick else 300
   atoms = structures.random_packing(n, 0.2, 0.1, seed=1)
   R, radii, box = structures.to_arrays(atoms)
-  sc = Scene(R, radii, box, Model('durian'))
+  sc = Scene(R, radii, box, make_model('durian'))
   a = step_time(sc, steps=500, chunk=500)
   frames = []
-  b = step_time(sc, steps=500, chunk=1, on_chunk=lambda s, R, F, e: frames.append(np.asarray(R)))
-  out.append(dict(saving=f'energy and frame only every 500 steps instead of every step, N={n} durian',
+  b = step_time(sc, steps=500, chunk=500, record_every=1,
+                observers=[lambda report: frames.extend(f.position for f in report.frames)])
+  out.append(dict(saving=f'energy and frame only every 500 steps instead of every step '
+                         f'(recorded in the chunk), N={n} durian',
                   with_s=a, without_s=b))
   # one compilation across an r0 sweep
   pair = structures.bubble_pair(2.0).positions
   values = np.linspace(0.5, 0.99, 5 if quick else 13)
   t = time.perf_counter()
-  sc = Scene(pair, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=0.9)])
+  sc = Scene(pair, 1.0, model=make_model('morse_witten'), externals=[HarmonicCage(r0=0.9)])
   for r0 in values:
     sc.equilibrate(force_tol=1e-12, r0=r0)
   a = (time.perf_counter() - t) / len(values)
   t = time.perf_counter()
   for r0 in values:
-    Scene(pair, 1.0, model=Model('morse_witten'), externals=[HarmonicCage(r0=float(r0))]).equilibrate(force_tol=1e-12)
+    Scene(pair, 1.0, model=make_model('morse_witten'), externals=[HarmonicCage(r0=float(r0))]).equilibrate(force_tol=1e-12)
   b = (time.perf_counter() - t) / len(values)
   out.append(dict(saving=f'one compilation for an r0 sweep ({len(values)} points), per point incl. compile',
                   with_s=a, without_s=b))
@@ -363,11 +389,11 @@ def savings(quick):
     for points in (5, 64):
       values = np.linspace(0.5, 0.99, points)
       t = time.perf_counter()
-      sc = Scene(pair, 1.0, model=Model(model), externals=[HarmonicCage(r0=0.9)])
+      sc = Scene(pair, 1.0, model=make_model(model), externals=[HarmonicCage(r0=0.9)])
       sc.equilibrate_batch(force_tol=1e-12, r0=values)
       a = (time.perf_counter() - t) / points
       t = time.perf_counter()
-      sc = Scene(pair, 1.0, model=Model(model), externals=[HarmonicCage(r0=0.9)])
+      sc = Scene(pair, 1.0, model=make_model(model), externals=[HarmonicCage(r0=0.9)])
       for r0 in values:
         sc.equilibrate(force_tol=1e-12, r0=r0)
       b = (time.perf_counter() - t) / points

@@ -28,21 +28,24 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from foam_md import analytic, structures  # noqa: E402
-from foam_md.scene import HarmonicCage, Model, Scene  # noqa: E402
+from foam_md.external import HarmonicCage  # noqa: E402
+from foam_md.models import Durian, MorseWitten  # noqa: E402
+from foam_md.scene import Scene  # noqa: E402
 
 K_P, K_D = 1.0, 0.5
+MODELS = {'durian': Durian, 'morse_witten': MorseWitten}
 
 
 def sweep(model, r0s):
   """Equilibrium half-separation and contact energy for each r0 (one compile)."""
-  scene = Scene(structures.bubble_pair(2.0).positions, 1.0, model=Model(model),
+  scene = Scene(structures.bubble_pair(2.0).positions, 1.0, model=MODELS[model](),
                 externals=[HarmonicCage(r0=float(r0s[0]), k=K_P)])
   r, energy = [], []
   for r0 in r0s:
     result = scene.equilibrate(force_tol=1e-13, r0=r0)
     assert result.converged
     r.append(float(np.abs(np.asarray(result.position)[:, 0]).mean()))
-    energy.append(scene.analyse(result.position, r0=r0)['energy']['contacts'])
+    energy.append(scene.analyse(result.position, r0=r0).energy['contacts'])
   return np.array(r), np.array(energy)
 
 
@@ -81,7 +84,7 @@ def cell_convergence_figure(externals, fixed, title, out):
   atoms = structures.fcc_cluster(0.2)
   R = atoms.positions.copy()
   R[0] += [0.08, 0.05, -0.03]
-  scene = Scene(R, 1.0, model=Model('morse_witten'), externals=externals, fixed=fixed)
+  scene = Scene(R, 1.0, model=MorseWitten(), externals=externals, fixed=fixed)
   fig, ax = plt.subplots(figsize=(6, 4))
   for method, kw in (('fire', {}), ('descent', {'step': 0.1})):
     result = scene.equilibrate(method=method, max_steps=20000, **kw)

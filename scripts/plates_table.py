@@ -27,7 +27,8 @@ the gas side of a wetting film; that is what makes the contact angle 0):
 
     E_exact = A_free + 2 pi a^2 - 4 pi,     F_exact = -(1/2) dE/dh = p pi a^2.
 
-Morse-Witten (two opposite contacts on one bubble, walls x = h - 1):
+Morse-Witten (two opposite contacts on one bubble, walls x = h - 1;
+``foam_md.analytic.two_plates``):
 
     h - 1 = (f/4pi) ln(f/8pi)  <=>  f = 4 pi (h - 1) / W_{-1}((h - 1)/2),
     E_MW = (f^2/4pi) (ln(8pi/f) - 1/2),   dE_MW/dh = -2 f.
@@ -42,7 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import quad
 from scipy.optimize import brentq
-from scipy.special import lambertw
+
+from foam_md import analytic
 
 VOLUME = 4. * np.pi / 3.
 _QUAD = dict(epsabs=0., epsrel=1e-13, limit=400)
@@ -116,31 +118,27 @@ def exact_plates(h):
   return PlateShape(h, 1. / scale, c * scale, 2. * area * scale ** 2, 2. * volume * scale ** 3)
 
 
-def mw_force(h):
-  """Morse-Witten force on each plate: h - 1 = (f/4pi) ln(f/8pi)."""
-  x = float(h) - 1.
-  if x == 0.:
-    return 0.
-  return float((4. * np.pi * x / lambertw(x / 2., -1)).real)
-
-
-def mw_energy(h):
-  """Morse-Witten excess energy of the squeezed bubble."""
-  f = mw_force(h)
-  return 0. if f == 0. else f ** 2 / (4. * np.pi) * (np.log(8. * np.pi / f) - 0.5)
+def mw_plates(h):
+  """Morse-Witten force on each plate and energy (``analytic.two_plates``);
+  from h = 1 on the plates do not press the bubble: both 0."""
+  if h >= 1.:
+    return 0., 0.
+  f, energy, _ = analytic.two_plates(h)
+  return float(f), float(energy)
 
 
 def package_plates(h):
   """foam_md's Morse-Witten force and energy for the bubble between two walls."""
   import jax
   jax.config.update('jax_enable_x64', True)
-  from foam_md.scene import Scene, Model
+  from foam_md.models import MorseWitten
+  from foam_md.scene import Scene
   from foam_md.walls import Wall
-  scene = Scene([[0., 0., 0.]], 1.0, model=Model('morse_witten'),
+  scene = Scene([[0., 0., 0.]], 1.0, model=MorseWitten(),
                 externals=[Wall((0, 0, 1), -h), Wall((0, 0, -1), -h)])
   rep = scene.analyse([[0., 0., 0.]])
-  forces = [c['force'] for c in rep['contacts']]
-  return forces, rep['energy']['total'], rep['valid']
+  forces = [c['force'] for c in rep.contacts]
+  return forces, rep.energy['total'], rep.valid
 
 
 COMPRESSIONS = (0.001, 0.005, 0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3)
@@ -151,7 +149,7 @@ def table(compressions=COMPRESSIONS):
   for d in compressions:
     h = 1. - d
     ex = exact_plates(h)
-    fm, em = mw_force(h), mw_energy(h)
+    fm, em = mw_plates(h)
     rows.append(dict(compression=d, a=ex.a, p=ex.p, f_exact=ex.force, f_mw=fm,
                      f_err=fm / ex.force - 1., e_exact=ex.energy, e_mw=em,
                      e_err=em / ex.energy - 1.))
@@ -173,8 +171,9 @@ def main():
     print('\nfoam_md Scene (two walls) against the Morse-Witten formula:')
     for d in COMPRESSIONS:
       forces, energy, valid = package_plates(1. - d)
+      f_law, e_law = mw_plates(1. - d)
       print(f'  1 - h = {d:g}: forces {forces}, energy {energy:.10g} (formula '
-            f'{mw_force(1. - d):.10g}, {mw_energy(1. - d):.10g}), valid {valid}')
+            f'{f_law:.10g}, {e_law:.10g}), valid {valid}')
 
 
 if __name__ == '__main__':

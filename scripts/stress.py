@@ -38,7 +38,9 @@ def run(quick, float32):
   jax.config.update('jax_enable_x64', not float32)
   import jax.numpy as jnp
   from foam_md import durian, morse_witten as mw, space, structures
-  from foam_md.scene import HarmonicCage, Model, Scene
+  from foam_md.external import HarmonicCage
+  from foam_md.models import Durian, MorseWitten
+  from foam_md.scene import Scene
   from foam_md.walls import Wall
   free = space.free_space()
   dtype = 'float32' if float32 else 'float64'
@@ -150,19 +152,21 @@ def run(quick, float32):
   steps = 10_000 if quick else 100_000
   cell = structures.fcc_cluster(0.2).positions.copy()
   cell[0] += [0.3, -0.2, 0.1]
-  for model in ('durian', 'morse_witten'):
+  for model in (Durian(), MorseWitten()):
     for method in ('fire', 'descent'):
-      scene = Scene(cell, 1.0, model=Model(model), externals=[HarmonicCage(r0=2.0)])
+      scene = Scene(cell, 1.0, model=model, externals=[HarmonicCage(r0=2.0)])
       t = time.perf_counter()
-      # force_tol 0: never converges, so every one of the steps is taken
+      # force_tol 0: never converges, so every one of the steps is taken. The
+      # start (bubble 0 pushed 0.3 off centre) has no Morse-Witten solution;
+      # the minimiser brings it back in range (checked at chunk ends)
       res = scene.equilibrate(method=method, force_tol=0., max_steps=steps, chunk=10_000)
       h = res.history
       finite = int(np.sum(~np.isfinite(h.max_force)) + np.sum(~np.isfinite(np.asarray(res.position))))
       report = scene.analyse(res.position)
-      rows.append(dict(case=f'{res.steps} steps {method}, {model} 13 bubbles in a cage (final max force '
-                            f'{res.max_force:.1e}, valid {report["valid"]})',
+      rows.append(dict(case=f"{res.steps} steps {method}, {scene.describe()['model']} 13 bubbles in "
+                            f'a cage (final max force {res.max_force:.1e}, valid {report.valid})',
                        dtype=dtype, evaluations=res.steps, non_finite=finite, flag_mismatch=0,
-                       invalid=int(not report['valid']), order_dependence=0.,
+                       invalid=int(not report.valid), order_dependence=0.,
                        time_s=time.perf_counter() - t))
       print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
   return rows

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from foam_md import analytic
+
 _spec = importlib.util.spec_from_file_location(
     'plates_table', Path(__file__).resolve().parents[1] / 'scripts' / 'plates_table.py')
 plates = importlib.util.module_from_spec(_spec)
@@ -94,14 +96,17 @@ def test_sphere_limit():
 # ----------------------------------------- (b) Morse-Witten to leading order
 
 def test_mw_two_plate_law():
-  # the formulas compared below: h - 1 = (f/4pi) ln(f/8pi), dE/dh = -2 f
+  # the formulas compared below (analytic.two_plates): h - 1 = (f/4pi) ln(f/8pi), dE/dh = -2 f
   for d in COMPRESSIONS:
     h = 1. - d
-    f = plates.mw_force(h)
+    f = analytic.two_plates(h).force
     assert f / (4 * PI) * np.log(f / (8 * PI)) == pytest.approx(h - 1., rel=1e-12)
     eps = 1e-6
-    de = (plates.mw_energy(h + eps) - plates.mw_energy(h - eps)) / (2 * eps)
+    de = (analytic.two_plates(h + eps).energy - analytic.two_plates(h - eps).energy) / (2 * eps)
     assert de == pytest.approx(-2. * f, rel=1e-6)
+  # the script's table: no force or energy once the plates stop pressing (h = 1)
+  assert plates.mw_plates(1.) == (0., 0.)
+  assert plates.mw_plates(1. - d) == (f, analytic.two_plates(h).energy)
 
 
 def test_mw_converges_to_exact(shapes):
@@ -113,8 +118,9 @@ def test_mw_converges_to_exact(shapes):
   # i.e. about -0.2 f in the force: the error vanishes linearly (up to logs)
   # with the compression. Bounds: the measured value at 1 - h = 0.005 with
   # ~10 % headroom.
-  f_err = [plates.mw_force(1. - d) / shapes[d].force - 1. for d in COMPRESSIONS]
-  e_err = [plates.mw_energy(1. - d) / shapes[d].energy - 1. for d in COMPRESSIONS]
+  mw = [analytic.two_plates(1. - d) for d in COMPRESSIONS]
+  f_err = [m.force / shapes[d].force - 1. for m, d in zip(mw, COMPRESSIONS)]
+  e_err = [m.energy / shapes[d].energy - 1. for m, d in zip(mw, COMPRESSIONS)]
   for err in (f_err, e_err):
     assert all(e < 0. for e in err)
     assert all(abs(b) < abs(a) for a, b in zip(err, err[1:]))
