@@ -78,5 +78,6 @@ def test_second_morse_witten_run_reuses_the_compiled_chunk():
   first = scene.equilibrate()
   second = scene.equilibrate()
   eq = scene.equilibrator()
-  assert eq._run_chunk._cache_size() == 1 and eq._init._cache_size() == 1
+  # the start is the first iteration of the chunk program: one program
+  assert eq._run_chunk._cache_size() == 1 and scene._evaluate._cache_size() == 1
   assert first.steps == second.steps and first.converged
