@@ -19,7 +19,6 @@ and a state grown by :func:`~foam_md.interaction.next_capacity`; an overflow is
 never silent. A new run starts with at least the capacity the last run grew
 to, and with the last list updated to its positions (no recompilation).
 """
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Optional, Sequence
@@ -34,6 +33,7 @@ from foam_md.errors import FoamInputError
 from foam_md.interaction import Interaction, next_capacity, stack
 from foam_md.minimize import force_function, method as minimizer_method, stepper
 from foam_md.neighbors import ListKeeper
+from foam_md.observers import Frame, Report, as_observer, progress_bar
 
 # redoing a chunk more often than this means the structure is exploding
 MAX_REGROWTHS = 10
@@ -49,37 +49,6 @@ class History:
   max_force: np.ndarray
   mean_force: np.ndarray
   energy: np.ndarray
-
-
-@dataclass(frozen=True)
-class Frame:
-  """One recorded state: ``step``, ``position`` and net ``force`` ``[n, 3]``, ``energy``."""
-  step: int
-  position: np.ndarray
-  force: np.ndarray
-  energy: float
-
-
-@dataclass(frozen=True)
-class Report:
-  """What :meth:`Equilibrator.irun` yields after each chunk (and at step 0).
-
-  ``steps`` taken so far, ``k`` in this chunk; ``position``/``force`` ``[n,
-  3]`` (device arrays) and ``energy``, ``max_force``, ``mean_force`` now;
-  ``history`` ``[k, 4]`` rows (step, max force, mean force, energy);
-  ``frames`` recorded in the chunk (and its last state); ``neighbor`` the
-  current list; ``reallocations`` so far."""
-  steps: int
-  k: int
-  position: jnp.ndarray
-  force: jnp.ndarray
-  energy: float
-  max_force: float
-  mean_force: float
-  history: np.ndarray
-  frames: list
-  neighbor: object
-  reallocations: int
 
 
 @dataclass(frozen=True)
@@ -99,15 +68,6 @@ class Result:
   stop_reason: Optional[str] = None
 
 
-@dataclass(frozen=True)
-class Observer:
-  """``fn(report) -> None or a stop reason``, called at step 0, at the
-  first chunk end at or after each multiple of ``interval`` steps, and at
-  the end of the run."""
-  fn: Callable
-  interval: int = 1
-
-
 @dataclass
 class _Run:
   """Host bookkeeping of one run (single, or one member of a batch)."""
@@ -118,19 +78,6 @@ class _Run:
   reason: Optional[str] = None
 
 
-def progress_bar(total: int) -> Observer:
-  """A tqdm bar as an observer (drawn only where stderr is a terminal)."""
-  from tqdm import tqdm
-  bar = tqdm(total=total, unit='step', leave=False, disable=not sys.stderr.isatty())
-
-  def update(report):
-    bar.update(report.k)
-    bar.set_postfix(max_force=f'{report.max_force:.2e}')
-    if report.steps >= total:
-      bar.close()
-  return Observer(update)
-
-
 def compile_in_parallel(lowered: Sequence) -> None:
   """Compile lowered jitted programs (``jax.jit(f).lower(...)``) at once, one
   thread each. XLA compiles outside the GIL, and a jitted call with the same
@@ -139,10 +86,6 @@ def compile_in_parallel(lowered: Sequence) -> None:
   threads for the three Morse-Witten programs of the 13-bubble cell)."""
   with ThreadPoolExecutor(max(len(lowered), 1)) as pool:
     list(pool.map(lambda program: program.compile(), lowered))
-
-
-def _as_observer(o) -> Observer:
-  return o if isinstance(o, Observer) else Observer(o)
 
 
 def _max_capacity(a, b):
@@ -354,7 +297,7 @@ class Equilibrator:
         run is longer than 10 chunks).
       energy_kwargs: traced parameters passed to the energy.
     """
-    observers = [_as_observer(o) for o in observers]
+    observers = [as_observer(o) for o in observers]
     if progress or (progress is None and max_steps > 10 * self.chunk):
       observers.append(progress_bar(max_steps))
     due = [0] * len(observers)

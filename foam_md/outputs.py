@@ -66,7 +66,7 @@ class TrajectoryWriter:
     self.frames += 1
 
   def write_frames(self, frames) -> None:
-    """Append :class:`~foam_md.equilibrate.Frame` records (``step``,
+    """Append :class:`~foam_md.observers.Frame` records (``step``,
     ``position``, ``force``, ``energy``), e.g. those of a run's report."""
     for frame in frames:
       self.write(frame.step, frame.position, frame.force, frame.energy)

@@ -17,7 +17,8 @@ import numpy as np
 
 from foam_md import outputs, precision
 from foam_md.config import Config, Random
-from foam_md.equilibrate import Observer, Result
+from foam_md.equilibrate import Result
+from foam_md.observers import Observer
 from foam_md.models import Durian
 from foam_md.scene import Scene
 

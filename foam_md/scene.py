@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 
 from foam_md import analysis, structures
-from foam_md.equilibrate import Equilibrator, Observer, compile_in_parallel
+from foam_md.equilibrate import Equilibrator, compile_in_parallel
+from foam_md.observers import Observer
 from foam_md.errors import FoamInputError
 from foam_md.interaction import combine, energy_function
 from foam_md.models import Durian
@@ -172,7 +173,7 @@ class Scene:
                   progress=None, **energy_kwargs):
     """Run the minimiser from ``positions`` (default: the scene's) and return
     its :class:`~foam_md.equilibrate.Result`. ``observers`` see every chunk's
-    :class:`~foam_md.equilibrate.Report`; a run of a model with a range of
+    :class:`~foam_md.observers.Report`; a run of a model with a range of
     validity stops (``stop_reason``) at the end of a chunk that left it."""
     eq = self.equilibrator(method, force_tol, chunk, dt, step, record_every)
     R = jnp.asarray(self.positions if positions is None else positions)

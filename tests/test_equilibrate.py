@@ -7,7 +7,8 @@ import pytest
 import ase.io
 
 from foam_md import outputs, structures
-from foam_md.equilibrate import Equilibrator, Observer
+from foam_md.equilibrate import Equilibrator
+from foam_md.observers import Observer
 from foam_md.external import HarmonicCage
 from foam_md.interaction import stateless
 from foam_md.minimize import METHODS

@@ -150,6 +150,33 @@ class MorseWittenFunctions(NamedTuple):
   interaction: Interaction
 
 
+def _start(problem, f_init, reuse=None):
+  """Starting forces ``[c]`` of a solve: ``f_init`` (clipped to the cap)
+  where ``reuse`` says it belongs to the same contact, else the single-contact
+  guess (all of it without ``f_init``)."""
+  if f_init is None:
+    return problem.initial_guess()
+  f0 = jnp.clip(f_init, 0., problem.f_cap)
+  if reuse is not None:
+    f0 = jnp.where(reuse, f0, problem.initial_guess())
+  return jnp.where(problem.con.mask, f0, 0.)
+
+
+def _solution(problem, res: newton.SolveResult, tol) -> Solution:
+  """The :class:`Solution` of a solve ``res`` of ``problem``."""
+  con, f = problem.con, res.force
+  x_i, x_j = problem.displacements(f)
+  max_residual = jnp.max(jnp.abs(res.residual))
+  converged = max_residual <= tol
+  at_limit = jnp.any(con.mask & (f >= problem.f_cap * (1. - 1e-9)))
+  edge_force = touching_beyond_margin(problem, f)
+  overflow = problem.slots.overflow
+  valid = converged & ~at_limit & ~res.negative_curvature & ~overflow & ~edge_force
+  return Solution(con, f, x_i, x_j, res.residual, problem.bubble_energy(f), max_residual,
+                  jnp.asarray(tol, f.dtype), res.iterations, converged, at_limit,
+                  res.negative_curvature, overflow, edge_force, valid)
+
+
 def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Wall] = (),
                            margin: float = 0.2, neighbor: bool = False,
                            max_contacts: Optional[int] = None, tol: Optional[float] = None,
@@ -194,15 +221,8 @@ def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Wall] 
                                      **kwargs)
 
   def solve_problem(problem, f_init, reuse=None, solve_tol=tol):
-    # reuse: [c] where f_init belongs to the same contact (else the guess)
-    if f_init is None:
-      f0 = problem.initial_guess()
-    else:
-      f0 = jnp.clip(f_init, 0., problem.f_cap)
-      if reuse is not None:
-        f0 = jnp.where(reuse, f0, problem.initial_guess())
-      f0 = jnp.where(problem.con.mask, f0, 0.)
-    return newton.solve(problem, f0, solve_tol, max_iterations, cg_iterations)
+    return newton.solve(problem, _start(problem, f_init, reuse), solve_tol, max_iterations,
+                        cg_iterations)
 
   def solved(R, neighbor, f_init, **kwargs):
     """``(problem, SolveResult)`` at ``R``: the solve runs on the problem
@@ -212,22 +232,9 @@ def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Wall] 
     problem = contact_problem(con, slots, radii)
     return problem, solve_problem(problem.stopped(), f_init)
 
-  def solution(problem, res) -> Solution:
-    con, f = problem.con, res.force
-    x_i, x_j = problem.displacements(f)
-    max_residual = jnp.max(jnp.abs(res.residual))
-    converged = max_residual <= tol
-    at_limit = jnp.any(con.mask & (f >= problem.f_cap * (1. - 1e-9)))
-    edge_force = touching_beyond_margin(problem, f)
-    overflow = problem.slots.overflow
-    valid = converged & ~at_limit & ~res.negative_curvature & ~overflow & ~edge_force
-    return Solution(con, f, x_i, x_j, res.residual, problem.bubble_energy(f), max_residual,
-                    jnp.asarray(tol, f.dtype), res.iterations, converged, at_limit,
-                    res.negative_curvature, overflow, edge_force, valid)
-
   def solve_fn(R, neighbor=None, f_init=None, **kwargs) -> Solution:
     problem, res = solved(R, neighbor, f_init, **kwargs)
-    return solution(problem, res)
+    return _solution(problem, res, tol)
 
   def energy_fn(R, neighbor=None, f_init=None, **kwargs):
     problem, res = solved(R, neighbor, f_init, **kwargs)
@@ -239,7 +246,7 @@ def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Wall] 
     geometry (the analysis's evaluation)."""
     def energy(R):
       problem, res = solved(R, neighbor, None, **kwargs)
-      return -problem.value(lax.stop_gradient(res.force)), solution(problem.stopped(), res)
+      return -problem.value(lax.stop_gradient(res.force)), _solution(problem.stopped(), res, tol)
     (e, sol), grad = jax.value_and_grad(energy, has_aux=True)(R)
     return e, grad, sol
 
