@@ -12,7 +12,8 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from foam_md import structures
+from foam_md import bubbles
+from foam_md.walls import beyond_walls
 
 
 class Evaluation(NamedTuple):
@@ -77,11 +78,33 @@ def contact_records(report) -> list:
   return records
 
 
-def analyse(evaluation: Evaluation, radii, space, force_threshold: float) -> Analysis:
-  """The :class:`Analysis` of an evaluation of bubbles with ``radii`` ``[n]``
-  in ``space`` (:class:`foam_md.space.Space`)."""
+def physical(evaluation: Evaluation, positions, walls) -> tuple:
+  """``(valid, reason, bubbles)`` of what makes any model's state
+  unphysical: a number that is not finite, a bubble centre beyond a wall."""
+  numbers = [np.asarray(positions), evaluation.forces, evaluation.contact_energy,
+             evaluation.external_energy, evaluation.report.force]
+  if not all(np.all(np.isfinite(x)) for x in numbers):
+    bad = np.flatnonzero(~np.all(np.isfinite(np.asarray(positions)), axis=1)
+                         | ~np.all(np.isfinite(evaluation.forces), axis=1))
+    return False, 'the state is not finite', sorted(int(b) for b in bad)
+  beyond = beyond_walls(positions, walls)
+  if beyond:
+    i, w, s = beyond[0]
+    return (False, f'bubble {i} is beyond wall {w} (centre {-s:.4g} behind its plane)',
+            sorted({b for b, _, _ in beyond}))
+  return True, None, []
+
+
+def analyse(evaluation: Evaluation, positions, radii, space, walls,
+            force_threshold: float) -> Analysis:
+  """The :class:`Analysis` of an evaluation of bubbles at ``positions``
+  ``[n, 3]`` with ``radii`` ``[n]`` in ``space`` (:class:`foam_md.space.Space`)
+  with ``walls``: valid when the state is physical (:func:`physical`) and the
+  model's report says it is a solution of the model."""
   report = evaluation.report
-  valid, reason, bubbles = report.validity(radii)
+  valid, reason, invalid_bubbles = physical(evaluation, positions, walls)
+  if valid:
+    valid, reason, invalid_bubbles = report.validity(radii)
   records = contact_records(report)
   e_contacts, e_external = float(evaluation.contact_energy), float(evaluation.external_energy)
   pressure = liquid_fraction = None
@@ -89,8 +112,8 @@ def analyse(evaluation: Evaluation, radii, space, force_threshold: float) -> Ana
     con, force = report.contacts, report.force
     pair = (con.wall < 0) & con.mask & (force > 0)
     pressure = float(np.sum(force[pair] * con.distance[pair]) / (3. * space.volume))
-    liquid_fraction = float(structures.liquid_fraction(radii, space.box))
-  return Analysis(bool(valid), reason, bubbles, records,
+    liquid_fraction = float(bubbles.liquid_fraction(radii, space.box))
+  return Analysis(bool(valid), reason, invalid_bubbles, records,
                   [m for m, r in enumerate(records) if r['force'] > force_threshold],
                   {'total': e_contacts + e_external, 'contacts': e_contacts,
                    'external': e_external},

@@ -94,6 +94,85 @@ def _max_capacity(a, b):
   return None if a is None else max(a, b)
 
 
+# Why a chunk stopped before its budget, besides convergence and overflow
+# (the chunk then returns the last good state): the codes of STOP_REASONS.
+NOT_FINITE, DIVERGING, LEFT_RANGE = 1, 2, 3
+STOP_REASONS = {
+    NOT_FINITE: 'the forces are not finite',
+    DIVERGING: 'diverging: the largest net force grew a millionfold over the start '
+               '(the time step is too large for the stiffest contacts; lower dt)',
+    LEFT_RANGE: "stopped before the step that leaves the model's range of validity "
+                '(the contact equations lose their physical solution there)',
+}
+# a minimiser whose largest force grows this much over the start's has gone unstable
+DIVERGENCE_FACTOR = 1e6
+
+
+def _chunk_program(step_fn, free, radii, chunk, force_tol, record_every, use_nbr):
+  """``run_chunk(state, nbr, budget, start, reference, kwargs) -> (state, nbr,
+  k, max force, mean force, hist [chunk, 2], frames, stop code)``: up to
+  ``budget`` steps from ``state`` (a fresh state first evaluates its force:
+  the run's start, not a step). ``reference``: the start's largest force
+  (the divergence test's scale). A step that gives non-finite forces,
+  diverges, or leaves the model's range (from inside it) is not taken."""
+  n = radii.shape[0]
+  slots = 0 if record_every is None else chunk // record_every + 1
+
+  def stats(F):
+    norm = jnp.linalg.norm(F, axis=1)
+    n_free = jnp.maximum(jnp.sum(free), 1)
+    return jnp.max(jnp.where(free, norm, 0.)), jnp.sum(jnp.where(free, norm, 0.)) / n_free
+
+  def overflow(state, nbr):
+    over = state.energy_state.overflow
+    return over | (nbr.did_buffer_overflow != 0) if use_nbr else over
+
+  def stop_code(started, state, new, maxf, reference):
+    finite = jnp.isfinite(maxf) & jnp.all(jnp.isfinite(new.position))
+    diverging = maxf > DIVERGENCE_FACTOR * jnp.maximum(reference, force_tol)
+    left = new.energy_state.out_of_range & ~state.energy_state.out_of_range
+    code = jnp.where(diverging, DIVERGING, jnp.where(left, LEFT_RANGE, 0))
+    return jnp.where(~finite, NOT_FINITE, jnp.where(started, 0, code))
+
+  def run_chunk(state, nbr, budget, start, reference, kwargs):
+    def cond(carry):
+      state, nbr, k, maxf, _, _, code = carry
+      going = (k < budget) & (maxf > force_tol) & ~overflow(state, nbr)
+      return (state.fresh | going) & (code == 0)
+
+    def body(carry):
+      state, nbr, k, maxf_old, hist, frames, _ = carry
+      started = state.fresh
+      new = step_fn(state, neighbor=nbr, **kwargs)
+      new_nbr = nbr.update(new.position) if use_nbr else nbr
+      maxf, meanf = stats(new.force)
+      code = stop_code(started, state, new, maxf, jnp.where(started, maxf, reference))
+      take = code == 0
+      state, nbr = jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b),
+                                          (new, new_nbr), (state, nbr))
+      stepped = take & ~started
+      hist = hist.at[jnp.where(stepped, k, chunk)].set(jnp.stack([maxf, meanf]), mode='drop')
+      if slots:
+        step = start + k + 1
+        # the multiples of record_every in (start, step], counted from 0
+        slot = jnp.where((step % record_every == 0) & stepped,
+                         step // record_every - start // record_every - 1, slots)
+        frames = jax.tree_util.tree_map(
+            lambda buf, x: buf.at[slot].set(x, mode='drop'), frames,
+            (step, state.position, state.force, state.energy))
+      return (state, nbr, k + jnp.where(stepped, 1, 0), jnp.where(take, maxf, maxf_old), hist,
+              frames, code)
+
+    maxf0 = stats(state.force)[0]
+    hist = jnp.zeros((chunk, 2), radii.dtype)
+    frames = (-jnp.ones(slots, jnp.int32), jnp.zeros((slots, n, 3), radii.dtype),
+              jnp.zeros((slots, n, 3), radii.dtype), jnp.zeros(slots, radii.dtype))
+    state, nbr, k, maxf, hist, frames, code = lax.while_loop(
+        cond, body, (state, nbr, 0, maxf0, hist, frames, 0))
+    return state, nbr, k, maxf, stats(state.force)[1], hist, frames, code
+  return run_chunk
+
+
 class Equilibrator:
   """Compiled minimiser for one interaction, reusable across runs and parameters.
 
@@ -136,54 +215,11 @@ class Equilibrator:
     fresh, step_fn = stepper(minimizer_method(method, shift_fn, radii, dt, step),
                              force_function(interaction, free))
     self._fresh = fresh
-    force_tol = self.force_tol
-    slots = 0 if record_every is None else chunk // record_every + 1
-
-    def stats(F):
-      norm = jnp.linalg.norm(F, axis=1)
-      n_free = jnp.maximum(jnp.sum(free), 1)
-      return jnp.max(jnp.where(free, norm, 0.)), jnp.sum(jnp.where(free, norm, 0.)) / n_free
-
-    def overflow(state, nbr):
-      over = state.energy_state.overflow
-      return over | (nbr.did_buffer_overflow != 0) if use_nbr else over
-
-    def run_chunk(state, nbr, budget, start, kwargs):
-      # a fresh state first evaluates its force (the run's start, not a step)
-      def cond(carry):
-        state, nbr, k, maxf, _, _ = carry
-        going = (k < budget) & (maxf > force_tol) & ~overflow(state, nbr) & jnp.isfinite(maxf)
-        return state.fresh | going
-
-      def body(carry):
-        state, nbr, k, _, hist, frames = carry
-        started = state.fresh
-        state = step_fn(state, neighbor=nbr, **kwargs)
-        if use_nbr:
-          nbr = nbr.update(state.position)
-        maxf, meanf = stats(state.force)
-        hist = hist.at[jnp.where(started, chunk, k)].set(jnp.stack([maxf, meanf]), mode='drop')
-        if slots:
-          step = start + k + 1
-          # the multiples of record_every in (start, step], counted from 0
-          slot = jnp.where((step % record_every == 0) & ~started,
-                           step // record_every - start // record_every - 1, slots)
-          frames = jax.tree_util.tree_map(
-              lambda buf, x: buf.at[slot].set(x, mode='drop'), frames,
-              (step, state.position, state.force, state.energy))
-        return state, nbr, k + jnp.where(started, 0, 1), maxf, hist, frames
-
-      maxf0 = stats(state.force)[0]
-      hist = jnp.zeros((chunk, 2), radii.dtype)
-      frames = (-jnp.ones(slots, jnp.int32), jnp.zeros((slots, n, 3), radii.dtype),
-                jnp.zeros((slots, n, 3), radii.dtype), jnp.zeros(slots, radii.dtype))
-      state, nbr, k, maxf, hist, frames = lax.while_loop(
-          cond, body, (state, nbr, 0, maxf0, hist, frames))
-      return state, nbr, k, maxf, stats(state.force)[1], hist, frames
-
+    run_chunk = _chunk_program(step_fn, free, radii, chunk, self.force_tol, record_every,
+                               use_nbr)
     self._run_chunk = jax.jit(run_chunk)
     # a parameter sweep as one batch: every point advances in the same chunk
-    self._run_chunk_batch = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, 0, 0, 0)))
+    self._run_chunk_batch = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, 0, 0, 0, 0)))
 
   # -- host side ------------------------------------------------------------
 
@@ -206,7 +242,7 @@ class Equilibrator:
     kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
     neighbor, _ = self._neighbor(R, neighbor)
     state = self._fresh(R, self._energy_state(R, neighbor, self._capacity))
-    return [self._run_chunk.lower(state, neighbor, self.chunk, 0, kw)]
+    return [self._run_chunk.lower(state, neighbor, self.chunk, 0, 0., kw)]
 
   def _energy_state(self, R, neighbor, capacity):
     return self.interaction.init(R, neighbor, capacity)
@@ -231,9 +267,10 @@ class Equilibrator:
       states = [self._energy_state(R, neighbor, capacity) for R in positions]
     return neighbor, states
 
-  def _chunk_report(self, run: _Run, state, nbr, k, maxf, meanf, hist, frames,
-                    realloc) -> Report:
-    """Book a chunk of ``k`` steps (0: the start) into ``run`` and report it."""
+  def _chunk_report(self, run: _Run, state, nbr, k, maxf, meanf, hist, frames, realloc,
+                    code) -> Report:
+    """Book a chunk of ``k`` steps (0: the start) that stopped with ``code``
+    (0, or a key of ``STOP_REASONS``) into ``run`` and report it."""
     e = float(state.energy)
     rows = np.column_stack([np.arange(run.steps + 1, run.steps + k + 1), hist[:k],
                             np.full(k, np.nan)])
@@ -243,13 +280,13 @@ class Equilibrator:
     run.rows.append(rows)
     run.steps += k
     run.max_force, run.energy = float(maxf), e
-    if not np.isfinite(run.max_force):
-      run.reason = 'the forces are not finite'
+    if code:
+      run.reason = STOP_REASONS[code]
     recorded = [Frame(int(s), p, f, float(en)) for s, p, f, en in zip(*frames) if s >= 0]
     if not recorded or recorded[-1].step != run.steps:
       recorded.append(Frame(run.steps, np.asarray(state.position), np.asarray(state.force), e))
     return Report(run.steps, k, state.position, state.force, e, run.max_force, meanf, rows,
-                  recorded, nbr, realloc)
+                  recorded, nbr, realloc, run.reason)
 
   def irun(self, R, max_steps: int = 100_000, neighbor=None, **energy_kwargs) -> Iterator[Report]:
     """Equilibrate from positions ``R`` ``[n, 3]``, yielding a :class:`Report`
@@ -261,12 +298,12 @@ class Equilibrator:
     kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
     neighbor, reallocations = self._neighbor(R, neighbor)
     state = self._fresh(R, self._energy_state(R, neighbor, self._capacity))
-    run, retries = _Run(), 0
+    run, retries, reference = _Run(), 0, 0.
     while state.fresh or (run.steps < max_steps and not run.max_force <= self.force_tol
                           and run.reason is None):
       # a fresh state's chunk of 0 steps evaluates the start
       budget = 0 if state.fresh else min(self.chunk, max_steps - run.steps)
-      out = self._run_chunk(state, neighbor, budget, run.steps, kw)
+      out = self._run_chunk(state, neighbor, budget, run.steps, reference, kw)
       new_state, new_nbr = out[0], out[1]
       nbr_over = neighbor is not None and bool(new_nbr.did_buffer_overflow)
       if nbr_over or bool(new_state.energy_state.overflow):
@@ -276,13 +313,19 @@ class Equilibrator:
         state = state.set(energy_state=estate)
         reallocations += 1
         continue
-      retries, state, neighbor = 0, new_state, new_nbr
+      retries, neighbor = 0, new_nbr
+      start_failed = bool(new_state.fresh)  # the start itself gave non-finite forces
+      state = new_state.set(fresh=jnp.zeros((), bool)) if start_failed else new_state
       self._capacity = state.energy_state.capacity
       if self._lists is not None:
         self._lists.keep(neighbor)
-      yield self._chunk_report(run, state, neighbor, int(out[2]), out[3], float(out[4]),
-                               np.asarray(out[5]), [np.asarray(x) for x in out[6]],
-                               reallocations)
+      report = self._chunk_report(run, state, neighbor, int(out[2]),
+                                  np.inf if start_failed else out[3], float(out[4]),
+                                  np.asarray(out[5]), [np.asarray(x) for x in out[6]],
+                                  reallocations, int(out[7]))
+      if report.steps == 0:
+        reference = report.max_force
+      yield report
 
   def run(self, R, max_steps: int = 100_000, neighbor=None, observers: Sequence = (),
           progress: Optional[bool] = None, **energy_kwargs) -> Result:
@@ -310,8 +353,7 @@ class Equilibrator:
           reason = reason or o.fn(report)
       if reason is not None:
         break
-    if not np.isfinite(report.max_force):
-      reason = 'the forces are not finite'
+    reason = report.stop_reason or reason
     return Result(report.position, bool(report.max_force <= self.force_tol), report.steps,
                   report.max_force, report.energy, _history(rows), report.neighbor,
                   report.reallocations, reason)
@@ -340,7 +382,7 @@ class Equilibrator:
       return jax.tree_util.tree_map(lambda x: x[m], tree)
     state = stack([self._fresh(R, self._energy_state(R, None, self._capacity))] * b)
     runs = [_Run() for _ in range(b)]
-    reallocations, retries = np.zeros(b, int), 0
+    reallocations, retries, reference = np.zeros(b, int), 0, np.zeros(b)
 
     def active():
       return np.array([r.steps < max_steps and not r.max_force <= self.force_tol
@@ -349,7 +391,7 @@ class Equilibrator:
       starts = np.array([r.steps for r in runs])
       budget = np.where(active() & ~np.asarray(state.fresh),
                         np.minimum(self.chunk, max_steps - starts), 0)
-      out = self._run_chunk_batch(state, None, budget, starts, kw)
+      out = self._run_chunk_batch(state, None, budget, starts, reference, kw)
       new_state = out[0]
       over = np.asarray(new_state.energy_state.overflow)
       if over.any():
@@ -360,15 +402,17 @@ class Equilibrator:
         reallocations += over
         continue
       retries, started = 0, np.asarray(state.fresh)
-      state = new_state
+      failed = np.asarray(new_state.fresh)  # starts that gave non-finite forces
+      state = new_state.set(fresh=jnp.zeros(b, bool))
       k, maxf, meanf, hist = (np.asarray(x) for x in out[2:6])
-      frames = [np.asarray(x) for x in out[6]]
+      frames, codes = [np.asarray(x) for x in out[6]], np.asarray(out[7])
       for m in np.flatnonzero(k | started):
-        self._chunk_report(runs[m], member(state, m), None, int(k[m]), maxf[m], float(meanf[m]),
-                           hist[m], [f[m] for f in frames], 0)
+        self._chunk_report(runs[m], member(state, m), None, int(k[m]),
+                           np.inf if failed[m] else maxf[m], float(meanf[m]), hist[m],
+                           [f[m] for f in frames], 0, int(codes[m]))
         if started[m]:
-          continue
-        if runs[m].reason is None and stop_fn is not None:
+          reference[m] = runs[m].max_force
+        elif runs[m].reason is None and stop_fn is not None:
           runs[m].reason = stop_fn(member(state.position, m), **{key: v[m] for key, v in kw.items()})
     self._capacity = state.energy_state.capacity
     return [Result(member(state.position, m), bool(r.max_force <= self.force_tol), r.steps,

@@ -13,8 +13,10 @@ empty state for stateless transformations, an :class:`Interaction` is
   the displacement function, so jax-md's ``perturbation`` and ``box`` work.
 
 A state is a pytree with ``overflow`` (traced bool: it ran out of capacity,
-redo the work with a larger one) and ``capacity`` (host int, or None for a
-state without one). Durian and the external fields have an empty state; the
+redo the work with a larger one), ``capacity`` (host int, or None for a
+state without one) and ``out_of_range`` (traced bool: the last evaluation
+left the model's range of validity, e.g. the Morse-Witten contact equations
+lost their solution; a run stops at the step where that happens). Durian and the external fields have an empty state; the
 Morse-Witten state holds the last contact forces and the slot table
 (:class:`foam_md.morse_witten.MorseWittenState`).
 """
@@ -33,10 +35,15 @@ class Interaction(NamedTuple):
 
 
 class Unbounded:
-  """Mixin of states that hold nothing sized: never overflow, no capacity."""
+  """Mixin of states that hold nothing sized and have no range of
+  validity: never overflow, no capacity, never out of range."""
 
   @property
   def overflow(self):
+    return jnp.zeros((), bool)
+
+  @property
+  def out_of_range(self):
     return jnp.zeros((), bool)
 
   @property
@@ -58,6 +65,10 @@ class States:
   def overflow(self):
     # elementwise, so that a batch of states keeps one flag per member
     return functools.reduce(jnp.logical_or, [p.overflow for p in self.parts])
+
+  @property
+  def out_of_range(self):
+    return functools.reduce(jnp.logical_or, [p.out_of_range for p in self.parts])
 
   @property
   def capacity(self):

@@ -8,7 +8,7 @@ as ASE's ``Dynamics.attach(fn, interval)`` does.
 """
 import sys
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Optional
 
 import numpy as np
 import jax.numpy as jnp
@@ -31,7 +31,8 @@ class Report:
   3]`` (device arrays) and ``energy``, ``max_force``, ``mean_force`` now;
   ``history`` ``[k, 4]`` rows (step, max force, mean force, energy);
   ``frames`` recorded in the chunk (and its last state); ``neighbor`` the
-  current list; ``reallocations`` so far."""
+  current list; ``reallocations`` so far; ``stop_reason`` why the run
+  stopped at this chunk, if the chunk itself stopped it (None otherwise)."""
   steps: int
   k: int
   position: jnp.ndarray
@@ -43,6 +44,7 @@ class Report:
   frames: list
   neighbor: object
   reallocations: int
+  stop_reason: Optional[str] = None
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 import jax
 import jax.numpy as jnp
 
-from foam_md import analysis, structures
+from foam_md import analysis, bubbles
 from foam_md.equilibrate import Equilibrator, compile_in_parallel
 from foam_md.observers import Observer
 from foam_md.errors import FoamInputError
@@ -37,7 +37,7 @@ ALL_PAIRS_MAX = 64
 
 def _check_positions(positions, radii):
   """Validated positions ``[n, 3]`` and radii ``[n]``, no two centres coincident."""
-  positions, radii = structures.check_bubbles(positions, radii)
+  positions, radii = bubbles.check_bubbles(positions, radii)
   # coincident centres have no contact direction
   pairs = cKDTree(positions).query_pairs(1e-9 * radii.min(), output_type='ndarray')
   if len(pairs):
@@ -53,7 +53,7 @@ def _free_mask(fixed, positions, radii):
   if isinstance(fixed, str):
     if fixed != 'outer':
       raise FoamInputError(f'fixed: use "outer" or a list of bubble indices, got {fixed!r}')
-    return ~structures.outer_mask(positions, radii)
+    return ~bubbles.outer_mask(positions, radii)
   fixed = np.asarray(fixed)
   if fixed.dtype == bool:
     if fixed.shape != (n,):
@@ -127,14 +127,14 @@ class Scene:
   def from_atoms(cls, atoms, **kwargs):
     """Scene from ASE ``Atoms`` (radii from the per-atom array ``radius``;
     a per-atom bool array ``fixed`` is used unless ``fixed`` is given)."""
-    positions, radii, box = structures.to_arrays(atoms)
+    positions, radii, box = bubbles.to_arrays(atoms)
     if 'fixed' not in kwargs and 'fixed' in atoms.arrays:
       kwargs['fixed'] = np.asarray(atoms.arrays['fixed'], bool)
     return cls(positions, radii, box, **kwargs)
 
   def to_atoms(self, positions=None):
-    return structures.from_arrays(self.positions if positions is None else np.asarray(positions),
-                                  self.radii, self.space.box, fixed=~self.free)
+    return bubbles.from_arrays(self.positions if positions is None else np.asarray(positions),
+                               self.radii, self.space.box, fixed=~self.free)
 
   def allocate(self, R=None):
     """A neighbour list for positions ``R`` (None when all pairs are used)."""
@@ -235,8 +235,8 @@ class Scene:
 
   def analyse(self, R, neighbor=None, **energy_kwargs) -> analysis.Analysis:
     """Contacts, energies, pressure and validity at positions ``R`` ``[n, 3]``."""
-    return analysis.analyse(self.evaluate(R, neighbor, **energy_kwargs), self.radii,
-                            self.space, self.model.force_threshold)
+    return analysis.analyse(self.evaluate(R, neighbor, **energy_kwargs), R, self.radii,
+                            self.space, self.walls, self.model.force_threshold)
 
   def describe(self) -> dict:
     """Static description of the scene for ``results.json``."""

@@ -42,16 +42,22 @@ def wall_distances(R, normals, offsets):
   return R @ normals.T - offsets[None, :]
 
 
+def beyond_walls(positions, walls: Sequence[Wall]) -> list:
+  """``[(bubble, wall, signed distance)]`` of the centres ``[n, 3]`` on or
+  behind a wall's plane (distance <= 0), bubble by bubble."""
+  if not walls:
+    return []
+  normals, offsets = (np.asarray(a) for a in wall_arrays(walls))
+  s = np.asarray(positions) @ normals.T - offsets[None, :]
+  return [(int(i), int(w), float(s[i, w])) for i, w in np.argwhere(~(s > 0))]
+
+
 def check_inside(positions, radii, walls: Sequence[Wall]) -> None:
   """Raise if any bubble centre lies outside a wall (behind its plane)."""
-  if not walls:
-    return
-  normals, offsets = wall_arrays(walls)
-  s = np.asarray(wall_distances(jnp.asarray(positions), normals, offsets))
-  bad = np.argwhere(s <= 0)
-  if bad.size:
-    i, w = bad[0]
+  beyond = beyond_walls(positions, walls)
+  if beyond:
+    i, w, s = beyond[0]
     normal = ', '.join(f'{x:.6g}' for x in walls[w].normal)
     raise FoamInputError(
-        f'bubble {i} starts outside wall {w} (centre {s[i, w]:.4g} behind the plane '
+        f'bubble {i} starts outside wall {w} (centre {s:.4g} behind the plane '
         f'normal = [{normal}], offset = {walls[w].offset:.6g})')

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import pytest
 import ase.io
 
-from foam_md import outputs, structures
+from foam_md import bubbles, outputs, structures
 from foam_md.equilibrate import Equilibrator
 from foam_md.observers import Observer
 from foam_md.external import HarmonicCage
@@ -94,7 +94,7 @@ def test_neighbor_list_overflow_is_redone_not_silent():
 
 def test_neighbor_list_and_all_pairs_reach_the_same_crystal():
   atoms = structures.fcc_crystal(0.2, (3, 3, 3))
-  R, radii, box = structures.to_arrays(atoms)
+  R, radii, box = bubbles.to_arrays(atoms)
   R = R + np.random.default_rng(0).normal(scale=0.03, size=R.shape)
   results = [Scene(R, radii, box, Durian(), neighbor_list=nl).equilibrate()
              for nl in (True, False)]
@@ -226,3 +226,46 @@ def test_durian_minimiser_skips_pairs_of_fixed_bubbles(neighbor_list):
   assert result.energy == pytest.approx(scene.analyse(result.position).energy['total'], rel=1e-13)
   state = scene.parts.minimised.init(jnp.asarray(R), moving.allocate(jnp.asarray(R)) if moving else None)
   assert float(state.energy) > 0
+
+
+def test_a_diverging_run_stops_at_its_last_good_state():
+  # FIRE with dt = 2 (dt_max = 8) on springs of stiffness ~1 is unstable:
+  # the run stops within a few steps, its state finite, not converged
+  R = structures.fcc_cluster(0.2).positions
+  scene = Scene(R, 1.0, model=Durian(), externals=[HarmonicCage(r0=0.5)])
+  result = scene.equilibrate(dt=2.0, max_steps=1000)
+  assert not result.converged and 0 < result.steps < 100
+  assert result.stop_reason.startswith('diverging')
+  assert np.isfinite(np.asarray(result.position)).all() and np.isfinite(result.max_force)
+  # a step that gives non-finite forces is not taken: the start is kept
+  blown = scene.equilibrate(dt=1e308, max_steps=1000)
+  assert blown.steps == 0 and blown.stop_reason == 'the forces are not finite'
+  np.testing.assert_array_equal(np.asarray(blown.position), R)
+
+
+def test_a_bubble_pushed_through_a_wall_is_not_a_valid_state():
+  # Durian springs are unbounded: buoyancy Bo = 2 (force 8 pi / 3) pushes the
+  # bubble's centre 16.8 - 1 R beyond the lid, where the spring k delta
+  # balances it; converged, but not a physical state
+  from foam_md.external import Gravity
+  from foam_md.walls import Wall
+  scene = Scene([[0., 0., 0.]], 1.0, model=Durian(),
+                externals=[Gravity(bond_number=2.), Wall((0., 0., -1.), -1.)])
+  result = scene.equilibrate()
+  assert result.converged
+  assert np.asarray(result.position)[0, 2] == pytest.approx(8 * np.pi / 3 / 0.5, rel=1e-9)
+  report = scene.analyse(result.position)
+  assert not report.valid and report.invalid_bubbles == [0]
+  assert report.validity_reason.startswith('bubble 0 is beyond wall 0')
+
+
+def test_a_morse_witten_run_stops_before_the_step_that_leaves_its_range():
+  # a stiff cage squeezes the pair past the convexity bound (f = 4.02): the
+  # run keeps the last state with a solution instead of an absurd one
+  scene = Scene(structures.bubble_pair(2.0).positions, 1.0, model=MorseWitten(),
+                externals=[HarmonicCage(r0=0.3, k=10.)])
+  result = scene.equilibrate(max_steps=5000, chunk=50)
+  assert not result.converged and result.steps > 0
+  assert result.stop_reason.startswith("stopped before the step that leaves the model's range")
+  report = scene.analyse(result.position)
+  assert report.valid and 1. < report.contacts[0]['force'] < 4.02

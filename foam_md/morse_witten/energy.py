@@ -28,11 +28,11 @@ from jax_md import dataclasses, partition
 
 from foam_md import contacts as contacts_lib
 from foam_md import physics, precision
+from foam_md.bubbles import check_radii
 from foam_md.interaction import Interaction
 from foam_md.morse_witten import newton
 from foam_md.morse_witten.problem import contact_problem, touching_beyond_margin
 from foam_md.morse_witten.slots import Slots, build_slots
-from foam_md.structures import check_radii
 from foam_md.walls import Wall, wall_arrays
 
 # a minimiser's slot table holds the contacts within 1.25 x the margin
@@ -128,6 +128,8 @@ class MorseWittenState:
     in_table: ``[c]`` candidates the slot table holds.
     slots: the slot table ``[n, k]`` (``k`` is the state's capacity).
     overflow: a bubble had more candidates than ``k`` slots.
+    out_of_range: the last solve hit the convexity cap or met negative
+      curvature: the contact equations have no physical solution there.
   """
   force: jnp.ndarray
   i: jnp.ndarray
@@ -136,6 +138,7 @@ class MorseWittenState:
   in_table: jnp.ndarray
   slots: Slots
   overflow: jnp.ndarray
+  out_of_range: jnp.ndarray
 
   @property
   def capacity(self) -> int:
@@ -168,7 +171,7 @@ def _solution(problem, res: newton.SolveResult, tol) -> Solution:
   x_i, x_j = problem.displacements(f)
   max_residual = jnp.max(jnp.abs(res.residual))
   converged = max_residual <= tol
-  at_limit = jnp.any(con.mask & (f >= problem.f_cap * (1. - 1e-9)))
+  at_limit = problem.at_limit(f)
   edge_force = touching_beyond_margin(problem, f)
   overflow = problem.slots.overflow
   valid = converged & ~at_limit & ~res.negative_curvature & ~overflow & ~edge_force
@@ -282,7 +285,7 @@ def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, boun
     zeros_c = jnp.zeros(c, jnp.int32)
     slots = Slots(table, table < c, jnp.zeros_like(table), zeros_c, zeros_c, jnp.zeros((), bool))
     return MorseWittenState(jnp.zeros(c, radii.dtype), none, none, none, jnp.zeros(c, bool),
-                            slots, jnp.zeros((), bool))
+                            slots, jnp.zeros((), bool), jnp.zeros((), bool))
 
   def apply(R, state: MorseWittenState, neighbor=None, force_scale=0., **kwargs):
     """``(energy, state)``: the solve starts from the forces of the last call
@@ -304,9 +307,11 @@ def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, boun
                  near | fixed.mask))
     problem = contact_problem(con, slots, radii)
     solve_tol = jnp.clip(step_tol * force_scale, tol, max(tol, 1e-3))
-    f = lax.stop_gradient(solve_problem(problem.stopped(), state.force, same, solve_tol).force)
+    res = solve_problem(problem.stopped(), state.force, same, solve_tol)
+    f = lax.stop_gradient(res.force)
     new = lax.stop_gradient(MorseWittenState(f, con.i, con.j, con.wall, in_table, slots,
-                                             slots.overflow))
+                                             slots.overflow,
+                                             problem.at_limit(f) | res.negative_curvature))
     return -problem.value(f), new
 
   return Interaction(init, apply)

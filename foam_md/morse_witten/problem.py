@@ -53,6 +53,10 @@ class ContactProblem:
     differentiated energy: it shares the Green's-function table)."""
     return jax.tree_util.tree_map(jax.lax.stop_gradient, self)
 
+  def at_limit(self, f):
+    """Whether a force reached the convexity cap (the model past its validity)."""
+    return jnp.any(self.con.mask & (f >= self.f_cap * (1. - 1e-9)))
+
   def coupling(self, f):
     """``[n, k]``: sum over the bubble's other contacts of G f."""
     f_pad = jnp.concatenate([f, jnp.zeros(1, f.dtype)])
