@@ -13,7 +13,7 @@ stand for these units).
 import numpy as np
 from ase.calculators.calculator import Calculator, all_changes
 
-from foam_md import structures
+from foam_md import bubbles
 from foam_md.models import Durian
 from foam_md.scene import Scene
 
@@ -37,7 +37,7 @@ class FoamCalculator(Calculator):
     self._scene, self._key = None, None
 
   def _scene_for(self, atoms):
-    positions, radii, box = structures.to_arrays(atoms)
+    positions, radii, box = bubbles.to_arrays(atoms)
     key = (len(atoms), radii.tobytes(), None if box is None else box.tobytes())
     if key != self._key:
       self._scene = Scene(positions, radii, box, self.model, self.externals,

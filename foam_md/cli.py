@@ -4,7 +4,11 @@ Exit statuses of ``foam-md run``: 0 when the run did what was asked
 (converged and valid, or evaluated with ``max_steps = 0`` and valid), 1 when
 it did not converge or a state is invalid, 2 for bad input: errors in the
 input print one line (``foam-md: error: ...``) without a traceback, and
-nothing is written. ``run`` switches the whole process to float64 (unless the
+nothing is written; 130 (SIGINT) or 143 (SIGTERM), 128 + the signal's number
+as a shell reports it, for a run stopped by a signal, which still writes
+``results.json`` (``interrupted``: true) and ``history.csv`` for what it
+did (:class:`foam_md.runner.Interrupt`); a second signal, or one before the
+run starts, ends it with one line and writes nothing more. ``run`` switches the whole process to float64 (unless the
 config asks for float32) and on to a persistent compilation cache
 (:func:`use_float64`, :func:`enable_compilation_cache`). Heavy modules are
 imported only by the command that needs them, so ``foam-md --help`` is
@@ -12,6 +16,7 @@ instant.
 """
 import argparse
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -39,7 +44,10 @@ def _run(args):
 
 def exit_status(cfg, results: dict) -> int:
   """0 when the run did what was asked (converged, or evaluated with
-  ``max_steps = 0``) and every state is valid; 1 otherwise."""
+  ``max_steps = 0``) and every state is valid; 128 + the signal number when
+  a signal stopped it; 1 otherwise."""
+  if results.get('interrupted'):
+    return 128 + signal.Signals[results['signal']].value
   done = results['converged'] or cfg.equilibrate.max_steps == 0
   return 0 if done and results['valid'] else 1
 
@@ -143,6 +151,9 @@ def main(argv=None):
   except FoamInputError as error:
     print(f'foam-md: error: {error}', file=sys.stderr)
     return 2
+  except KeyboardInterrupt:
+    print('foam-md: interrupted', file=sys.stderr)
+    return 128 + signal.SIGINT.value
 
 
 if __name__ == '__main__':

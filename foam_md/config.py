@@ -27,7 +27,7 @@ import msgspec.toml
 import numpy as np
 from msgspec import Meta
 
-from foam_md import structures
+from foam_md import bubbles, precision, structures
 from foam_md.errors import FoamInputError
 from foam_md.external import Gravity, HarmonicCage
 from foam_md.models import Durian, MorseWitten
@@ -45,6 +45,37 @@ External = Union[HarmonicCage, Wall, Gravity]
 # float32 resolves net forces to about 1e-5 (foam_md.precision); a tolerance
 # below 1e-6 would never be met and the run would spend its whole budget
 FLOAT32_FORCE_TOL_MIN = 1e-6
+
+# Representable ranges, so that no sum, difference or product a run forms
+# (k r^2, Bo R^3, |R_i - R_j|^2) overflows float64, or float32 for forces of
+# physical size: lengths (coordinates, radii, box sides, moves, cage radii and
+# centres, wall offsets, skin) within LENGTH_MAX R0 in magnitude and radii at
+# least LENGTH_MIN R0; every other number within PARAMETER_MAX in magnitude;
+# the Durian exponent at most ALPHA_MAX (delta^alpha of a deep overlap);
+# integers (counts, indices, the seed) at most COUNT_MAX in magnitude, so that
+# a count, and a step counter plus a chunk, fit int32, what jit and jax-md's
+# loops take (a larger count reaches XLA's C++ and aborts the process).
+LENGTH_MAX = 1e6
+LENGTH_MIN = 1e-6
+PARAMETER_MAX = 1e12
+ALPHA_MAX = 10.0
+COUNT_MAX = 10**9
+LENGTH_KEYS = frozenset({'positions', 'box', 'radii', 'separation', 'spacing', 'displace', 'r0',
+                         'center', 'offset', 'skin'})
+# Sizes that fit: at most MAX_BUBBLES bubbles, and a run's memory, estimated
+# from the bubble count (BUBBLE_BYTES per bubble: positions, forces, FIRE state,
+# the neighbour list, the Morse-Witten slot table and its Newton blocks, with
+# jit's temporaries) and a periodic cell list (CELL_BYTES per cell), at most
+# MEMORY_MAX bytes; both are rough upper estimates.
+MAX_BUBBLES = 10**7
+BUBBLE_BYTES = {'durian': 4_000, 'morse_witten': 60_000}
+CELL_BYTES = 64
+MEMORY_MAX = 256 * 2**30
+ALL_PAIRS_MAX = 64  # the size below which a scene uses all pairs (foam_md.scene)
+# A compiled chunk holds its history (16 bytes a step) and its recorded frames
+# (FRAME_BYTES a bubble: position, force) in memory: at most CHUNK_MAX steps.
+CHUNK_MAX = 10**6
+FRAME_BYTES = 56
 
 
 # -- [structure] ---------------------------------------------------------------
@@ -85,8 +116,19 @@ class Structure(Params, tag_field='kind', kw_only=True):
       raise FoamInputError(f'structure.radii: {len(self.radii)} radii for {n} bubbles')
 
   def atoms(self, liquid_fraction: Optional[float] = None, base: Optional[Path] = None):
-    """ASE ``Atoms`` of the kind (see :mod:`foam_md.structures`)."""
+    """ASE ``Atoms`` of the kind (see :mod:`foam_md.bubbles`)."""
     raise NotImplementedError
+
+  def bubble_estimate(self):
+    """``(bubbles, key)``: about how many bubbles the kind makes (an upper
+    estimate, before building them) and the key that sets it; ``(None,
+    None)`` where only the file knows."""
+    return None, None
+
+  def box_sides(self):
+    """Lengths of the periodic box's sides (R0), or None (free space, or not
+    known before building)."""
+    return None
 
   def _fraction(self, liquid_fraction):
     """The liquid fraction to build at: a sweep point's, else the table's."""
@@ -126,10 +168,18 @@ class Positions(Structure, tag='positions', kw_only=True):
       raise FoamInputError(f'structure.box: expected 3 lengths or a 3x3 matrix, got {self.box!r}')
     self._check_radius_count(len(self.positions))
 
+  def bubble_estimate(self):
+    return len(self.positions), 'structure.positions'
+
+  def box_sides(self):
+    if self.box is None:
+      return None
+    return [float(np.linalg.norm(b)) if isinstance(b, tuple) else b for b in self.box]
+
   def atoms(self, liquid_fraction=None, base=None):
     n = len(self.positions)
-    return structures.from_arrays(np.asarray(self.positions, float),
-                                  np.broadcast_to(self.radii, n), self.box)
+    return bubbles.from_arrays(np.asarray(self.positions, float),
+                               np.broadcast_to(self.radii, n), self.box)
 
 
 class _Cluster(Structure, kw_only=True):
@@ -147,6 +197,12 @@ class _Cluster(Structure, kw_only=True):
     super().__post_init__()
     if self.spacing is not None and self.liquid_fraction is not None:
       raise FoamInputError('structure.spacing: give either spacing or liquid_fraction, not both')
+
+  def bubble_estimate(self):
+    if self.n_bubbles is not None:
+      return self.n_bubbles, 'structure.n_bubbles'
+    # close-packed sites within shells nearest-neighbour distances: (4 pi / 3) sqrt(2) s^3
+    return 6 * self.shells**3 + 20, 'structure.shells'
 
   def atoms(self, liquid_fraction=None, base=None):
     return self.lattice(self._fraction(liquid_fraction), self.spacing, self.radii,
@@ -170,6 +226,9 @@ class _Crystal(Structure, kw_only=True):
   repeat: tuple[Count, Count, Count] = (1, 1, 1)
   varies_liquid_fraction = needs_liquid_fraction = True
 
+  def bubble_estimate(self):
+    return 4 * math.prod(self.repeat), 'structure.repeat'  # at most 4 bubbles a cell
+
   def atoms(self, liquid_fraction=None, base=None):
     return self.lattice(self._fraction(liquid_fraction), self.repeat, self.radii)
 
@@ -191,8 +250,11 @@ class Random(Structure, tag='random', kw_only=True):
   n_bubbles: Count
   liquid_fraction: Optional[Fraction] = None
   polydispersity: NonNegative = 0.0
-  seed: int = 0
+  seed: Annotated[int, Meta(ge=0)] = 0
   varies_liquid_fraction = needs_liquid_fraction = True
+
+  def bubble_estimate(self):
+    return self.n_bubbles, 'structure.n_bubbles'
 
   def atoms(self, liquid_fraction=None, base=None):
     return structures.random_packing(self.n_bubbles, self._fraction(liquid_fraction),
@@ -210,7 +272,9 @@ class File(Structure, tag='file', kw_only=True):
     path = Path(self.path)
     if not path.is_absolute() and base is not None:
       path = Path(base) / path
-    return structures.read_structure(path, self.index)
+    if path.is_dir():
+      raise FoamInputError(f'structure.path: {path} is a directory, not a structure file')
+    return bubbles.read_structure(path, self.index)
 
 
 class Pair(Structure, tag='pair', kw_only=True):
@@ -251,7 +315,7 @@ class Equilibrate(Params, kw_only=True):
   method: Literal['fire', 'descent', 'overdamped'] = 'fire'
   force_tol: Optional[Positive] = None
   max_steps: Annotated[int, Meta(ge=0)] = 100_000
-  chunk: Count = 500
+  chunk: Annotated[int, Meta(gt=0, le=CHUNK_MAX)] = 500
   dt: Optional[Positive] = None
   step: Optional[Positive] = None
   neighbor_list: Auto = 'auto'
@@ -334,11 +398,97 @@ class Config(Params, kw_only=True):
       raise FoamInputError(f'structure.liquid_fraction: missing (needed for kind = "{s.kind}")')
     if sweep.r0 is not None and not any(isinstance(e, HarmonicCage) for e in self.external):
       raise FoamInputError('sweep.r0: needs an [[external]] of kind "harmonic_cage"')
+    data = msgspec.to_builtins(self)
+    for table in ('model', 'structure', 'external', 'equilibrate', 'sweep', 'output'):
+      _check_magnitudes(data[table], table, table)
+    radii = s.radii if isinstance(s.radii, list) else [s.radii]
+    for n, r in enumerate(radii):
+      if r < LENGTH_MIN:
+        raise FoamInputError(f'structure.radii: bubble {n} has radius {r:g}; radii must be '
+                             f'>= {LENGTH_MIN:g} R0')
+    if isinstance(self.model, Durian) and self.model.alpha > ALPHA_MAX:
+      raise FoamInputError(f'model.alpha: must be <= {ALPHA_MAX:g}, got {self.model.alpha:g}')
+    if isinstance(self.model, MorseWitten):
+      self._check_reachable()
+    n, key = s.bubble_estimate()
+    if n is not None:
+      check_size(self, n, s.box_sides(), key)
+
+  def _check_reachable(self):
+    """Refuse a Morse-Witten force tolerance its contact solve cannot reach:
+    net forces are resolved only to a few times the solve's residual
+    tolerance (foam_md.precision.MW_FORCE_TOL_FACTOR)."""
+    eq = self.equilibrate
+    if eq.force_tol is None:
+      return
+    dtype = np.float32 if eq.float32 else np.float64
+    tol = precision.solve_tol(dtype) if self.model.tol is None else self.model.tol
+    floor = precision.mw_force_tol_floor(tol)
+    if eq.force_tol < floor:
+      told = 'model.tol' if self.model.tol is not None else (
+          f'model.tol (default in {np.dtype(dtype).name})')
+      raise FoamInputError(
+          f'equilibrate.force_tol: {eq.force_tol:g} is below what a Morse-Witten solve to '
+          f'{told} = {tol:g} resolves; use equilibrate.force_tol >= {floor:g} '
+          f'({precision.MW_FORCE_TOL_FACTOR:g} x model.tol) or a smaller model.tol')
+
+
+def _check_magnitudes(value, where, key):
+  """Raise for the first number of ``value`` (plain data of a table, nested
+  lists and tables; ``key`` the name it sits under) beyond the representable
+  ranges above."""
+  if isinstance(value, dict):
+    for k, v in value.items():
+      _check_magnitudes(v, f'{where}.{k}', k)
+  elif isinstance(value, (list, tuple)):
+    for n, v in enumerate(value):
+      _check_magnitudes(v, f'{where}[{n}]', key)
+  elif isinstance(value, bool):
+    return
+  elif isinstance(value, int):
+    if abs(value) > COUNT_MAX:
+      raise FoamInputError(f'{where}: must be at most {COUNT_MAX:.0e} in magnitude (int32), '
+                           f'got {value}')
+  elif isinstance(value, float):
+    bound, what = ((LENGTH_MAX, ' R0 (a length)') if key in LENGTH_KEYS else (PARAMETER_MAX, ''))
+    if abs(value) > bound:
+      raise FoamInputError(f'{where}: must be at most {bound:g}{what} in magnitude, '
+                           f'got {value:g}')
+
+
+def check_size(cfg: 'Config', n: int, box_sides, key: str) -> None:
+  """Refuse a scene of ``n`` bubbles (periodic box sides ``box_sides`` in R0,
+  or None) whose run would not fit: above MAX_BUBBLES, or above MEMORY_MAX
+  bytes by the estimate above. ``key`` names what sets the size."""
+  if n > MAX_BUBBLES:
+    raise FoamInputError(f'{key}: makes about {n:.3g} bubbles; at most {MAX_BUBBLES:.0e} '
+                         'bubbles fit in memory')
+  memory = n * BUBBLE_BYTES[cfg.model.__struct_config__.tag]
+  eq = cfg.equilibrate
+  listed = eq.neighbor_list is True or (eq.neighbor_list == 'auto' and n > ALL_PAIRS_MAX)
+  if box_sides is not None and listed:
+    s = cfg.structure
+    radius = max(s.radii) if isinstance(s.radii, list) else s.radii
+    cell = 2 * radius * (1 + getattr(cfg.model, 'margin', 0.)) + eq.skin
+    memory += math.prod(max(1., side / cell) for side in box_sides) * CELL_BYTES
+  if memory > MEMORY_MAX:
+    raise FoamInputError(f'{key}: a run of {n:.3g} bubbles would need about '
+                         f'{memory / 2**30:.3g} GiB; at most {MEMORY_MAX / 2**30:g} GiB')
+  every = cfg.output.frame_every
+  if cfg.output.trajectory and every is not None:
+    frames = (eq.chunk // every + 1) * n * FRAME_BYTES
+    if frames > MEMORY_MAX:
+      raise FoamInputError(f'output.frame_every: {eq.chunk // every + 1} frames a chunk of '
+                           f'{n:.3g} bubbles would need about {frames / 2**30:.3g} GiB; at most '
+                           f'{MEMORY_MAX / 2**30:g} GiB (raise frame_every or lower '
+                           'equilibrate.chunk)')
 
 
 def load(path) -> Config:
   """Read and check a TOML config file."""
   path = Path(path)
+  if path.is_dir():
+    raise FoamInputError(f'{path}: is a directory, not a config file')
   if not path.is_file():
     raise FoamInputError(f'{path}: config file not found')
   try:

@@ -5,11 +5,14 @@ A run directory holds ``trajectory.extxyz`` (the start, a frame every
 positions, per-atom ``radius``, ``forces`` and ``fixed``; frame info ``step``,
 ``energy`` (as calculator result), ``max_force``; readable by ``ase.io.read(path, index=':')`` and by
 OVITO), ``history.csv`` (``step,max_force,mean_force,energy`` per step, energy
-only where logged) and ``results.json``. Frames are appended and flushed as the
-run goes, so an interrupted run keeps what it wrote. Existing outputs are never
-replaced unless ``overwrite`` is set.
+only where logged) and ``results.json``. Each frame is formatted in memory and
+appended in one write as the run goes, so a run killed at any moment (even by
+SIGKILL) leaves a file of whole frames, every prefix of it readable.
+``results.json`` is written atomically. Existing outputs are never replaced
+unless ``overwrite`` is set.
 """
 import csv
+import io
 import json
 import math
 import os
@@ -42,15 +45,20 @@ def prepare_run_dir(path, overwrite=False) -> Path:
 
 
 class TrajectoryWriter:
-  """Appends frames of a scene to an extended XYZ file.
+  """Appends frames of a scene to an extended XYZ file, each whole: formatted
+  in memory, then appended with one ``write`` system call (the kernel
+  completes a write before a signal, SIGKILL included, ends the process).
+  Frames reach the operating system at once, not the disk: ``fsync=True``
+  also waits for the disk (a power cut), at the cost of a disk flush a frame.
 
   Args:
-    path: ``.extxyz`` file (created on the first frame).
+    path: ``.extxyz`` file (created, or emptied, on the first frame).
     atoms: template ``Atoms`` with ``radius`` and ``fixed`` arrays and the cell.
+    fsync: wait for each frame to reach the disk.
   """
 
-  def __init__(self, path, atoms):
-    self.path, self.template = Path(path), atoms
+  def __init__(self, path, atoms, fsync: bool = False):
+    self.path, self.template, self.fsync = Path(path), atoms, fsync
     self.frames = 0
 
   def write(self, step, positions, forces, energy):
@@ -62,7 +70,19 @@ class TrajectoryWriter:
     # energy and forces travel as calculator results: ASE reads them back with
     # atoms.get_potential_energy() / get_forces(), OVITO as frame attributes
     atoms.calc = SinglePointCalculator(atoms, energy=float(energy), forces=forces)
-    ase.io.write(self.path, atoms, format='extxyz', append=self.frames > 0)
+    text = io.StringIO()
+    ase.io.write(text, atoms, format='extxyz')
+    data = text.getvalue().encode()
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if self.frames else os.O_TRUNC)
+    fd = os.open(self.path, flags, 0o666)
+    try:
+      written = os.write(fd, data)
+      while written < len(data):  # a regular file takes it all at once; a full disk may not
+        written += os.write(fd, data[written:])
+      if self.fsync:
+        os.fsync(fd)
+    finally:
+      os.close(fd)
     self.frames += 1
 
   def write_frames(self, frames) -> None:

@@ -23,3 +23,15 @@ def default_dtype():
   """The dtype JAX makes floats in now (float64 with ``jax_enable_x64``)."""
   import jax.numpy as jnp
   return jnp.zeros(()).dtype
+
+
+# A Morse-Witten net force is resolved only to a few times the contact solve's
+# residual tolerance (3-7e-12 for a 1e-12 solve in float64, ~1e-4 for 1e-5 in
+# float32): a force tolerance below this factor times the solve tolerance is
+# never met, and a run spends its whole budget.
+MW_FORCE_TOL_FACTOR = 10.0
+
+
+def mw_force_tol_floor(solve_tol: float) -> float:
+  """The smallest Morse-Witten force tolerance a solve to ``solve_tol`` reaches."""
+  return MW_FORCE_TOL_FACTOR * solve_tol

@@ -84,12 +84,32 @@ def render_path(source, out, backend='auto', subdivisions=3, capped=True, overwr
     `out` as a Path.
   """
   out = Path(out)
+  options = _checked_options(out, backend, cross_section, overwrite, kw)
+  scene = load_scene(source)
+  meshes = scene_meshes(scene, subdivisions=subdivisions, capped=capped)
+  if not meshes:
+    raise FoamInputError(f'{source}: no bubbles to draw')
+  walls = _walls(scene)
+  out.parent.mkdir(parents=True, exist_ok=True)
+  if cross_section is not None:
+    _draw_section(meshes, walls, out, cross_section, options)
+  else:
+    _draw_3d(scene, meshes, walls, out, backend, options)
+  return out
+
+
+def _checked_options(out, backend, cross_section, overwrite, kw):
+  """The drawing options `_OPTIONS` updated by `kw`, once the request is valid.
+
+  Checks everything that needs no loading (backend, option names, the format
+  of `out` for the backend, an existing `out`), so a bad request fails before
+  the meshes are built.
+  """
   if backend not in _BACKENDS:
     raise FoamInputError(f'unknown backend {backend!r}; use one of {", ".join(_BACKENDS)}')
   unknown = sorted(set(kw) - set(_OPTIONS))
   if unknown:
     raise FoamInputError(f'unknown render option(s) {", ".join(unknown)}; known: {", ".join(_OPTIONS)}')
-  options = {**_OPTIONS, **kw}
   suffix = out.suffix.lower()
   if suffix.lstrip('.') not in Figure().canvas.get_supported_filetypes():
     raise FoamInputError(f'{out}: unsupported image format {out.suffix!r}')
@@ -99,16 +119,12 @@ def render_path(source, out, backend='auto', subdivisions=3, capped=True, overwr
     raise FoamInputError(f'{out}: pyvista writes {", ".join(_PYVISTA_FORMATS)}, not {out.suffix!r}')
   if out.exists() and not overwrite:
     raise FoamInputError(f'{out}: file exists; pass overwrite=True to replace it')
-  scene = load_scene(source)
-  meshes = scene_meshes(scene, subdivisions=subdivisions, capped=capped)
-  if not meshes:
-    raise FoamInputError(f'{source}: no bubbles to draw')
-  walls = _walls(scene)
-  out.parent.mkdir(parents=True, exist_ok=True)
+  return {**_OPTIONS, **kw}
 
-  if cross_section is not None:
-    _draw_section(meshes, walls, out, cross_section, options)
-  elif backend == 'matplotlib' or suffix not in _PYVISTA_FORMATS:
+
+def _draw_3d(scene, meshes, walls, out, backend, options):
+  """Draw the 3D picture with `backend`; 'auto' falls back to matplotlib."""
+  if backend == 'matplotlib' or out.suffix.lower() not in _PYVISTA_FORMATS:
     _draw_matplotlib(scene, meshes, walls, out, options)
   elif backend == 'pyvista':
     usable, reason = pyvista_status()
@@ -120,12 +136,12 @@ def render_path(source, out, backend='auto', subdivisions=3, capped=True, overwr
     if usable:
       try:
         _draw_pyvista(scene, meshes, walls, out, options)
-        return out
+        return
       except Exception as error:  # any VTK failure: the fallback is the point of 'auto'
         reason = f'{type(error).__name__}: {error}'
-    warnings.warn(f'pyvista not used ({reason}); drawing with matplotlib', stacklevel=2)
+    # stacklevel 3: the warning names the caller of render_path.
+    warnings.warn(f'pyvista not used ({reason}); drawing with matplotlib', stacklevel=3)
     _draw_matplotlib(scene, meshes, walls, out, options)
-  return out
 
 
 def load_scene(source):

@@ -7,7 +7,16 @@ written as it goes) or :func:`run_sweep` (one equilibration per value of a
 points as one batch), then writes the history and ``results.json`` and
 returns the results dict. Timings of each phase (structure, compile and run,
 output) are recorded in ``results.json``.
+
+A SIGINT or SIGTERM during a run (:class:`Interrupt`) stops it at the end of
+the chunk in progress (or of the compile in progress: the first chunk end or
+step 0 after it), like any observer's stop: the state reached is analysed and
+``results.json`` (``interrupted``: true, ``signal``, ``stop_reason``
+"interrupted by SIGINT") and ``history.csv`` are written for what was done. A
+second signal aborts at once (``KeyboardInterrupt``), writing nothing more.
 """
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -16,10 +25,10 @@ import msgspec
 import numpy as np
 
 from foam_md import outputs, precision
-from foam_md.config import Config, Random
+from foam_md.config import Config, File, Random, check_size
 from foam_md.equilibrate import Result
 from foam_md.observers import Observer
-from foam_md.models import Durian
+from foam_md.models import Durian, MorseWitten
 from foam_md.scene import Scene
 
 # A pre-relaxation only has to bring a random start within the Morse-Witten
@@ -29,24 +38,67 @@ PRERELAX_FORCE_TOL = {np.dtype(np.float64): 1e-8, np.dtype(np.float32): 1e-4}
 PRERELAX_MAX_STEPS = 20_000
 
 
+class Interrupt:
+  """SIGINT and SIGTERM as a request to stop a run (a context manager that
+  installs the handlers in the main thread and restores the old ones).
+
+  The handler only records the signal, so no minimiser step, trajectory frame
+  or output file is cut in two; :meth:`observer` stops the run at the next
+  chunk end. A second signal raises ``KeyboardInterrupt``.
+  """
+  SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+  def __init__(self):
+    self.signal, self._previous = None, {}
+
+  def __enter__(self):
+    if threading.current_thread() is threading.main_thread():
+      self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+    return self
+
+  def __exit__(self, *exc):
+    for s, handler in self._previous.items():
+      signal.signal(s, handler)
+    return False
+
+  def _handle(self, signum, frame):
+    if self.signal is not None:
+      raise KeyboardInterrupt
+    self.signal = signal.Signals(signum)
+
+  @property
+  def reason(self) -> Optional[str]:
+    """The stop reason once a signal arrived (``"interrupted by SIGINT"``), else None."""
+    return None if self.signal is None else f'interrupted by {self.signal.name}'
+
+  def observer(self) -> Observer:
+    """An observer returning :attr:`reason`: the run stops at the next chunk end."""
+    return Observer(lambda report: self.reason)
+
+
 def build_scene(cfg: Config, liquid_fraction: Optional[float] = None,
                 base: Optional[Path] = None) -> Scene:
   """The :class:`Scene` of a config: its structure (at ``liquid_fraction``,
   a sweep point, when given; a relative structure file is read from
   ``base``), model and external terms as they are."""
   atoms = cfg.structure.build(liquid_fraction, base)
+  if isinstance(cfg.structure, File):  # its size is known only now
+    check_size(cfg, len(atoms), atoms.cell.lengths() if atoms.pbc.any() else None,
+               'structure.path')
   eq = cfg.equilibrate
   fixed = {} if cfg.structure.fixed is None else {'fixed': cfg.structure.fixed}
   return Scene.from_atoms(atoms, model=cfg.model, externals=cfg.external,
                           neighbor_list=eq.neighbor_list, skin=eq.skin, **fixed)
 
 
-def start_positions(scene: Scene, cfg: Config, log: Callable = print) -> np.ndarray:
+def start_positions(scene: Scene, cfg: Config, log: Callable = print,
+                    interrupt: Optional[Interrupt] = None) -> np.ndarray:
   """Where a run of ``scene`` starts: its positions, relaxed first with Durian
   springs where the model has a range of validity and the start may lie far
   outside it (random packings overlap deeply; the Morse-Witten contact
   equations have no solution there). ``prerelax = "auto"`` does it for
-  random packings. ``scene`` is not changed."""
+  random packings. ``scene`` is not changed; ``interrupt`` stops the
+  pre-relaxation too."""
   wanted = cfg.equilibrate.prerelax
   if wanted == 'auto':
     wanted = isinstance(cfg.structure, Random)
@@ -56,15 +108,24 @@ def start_positions(scene: Scene, cfg: Config, log: Callable = print) -> np.ndar
                  ~scene.free, scene.uses_neighbor_list, scene.skin)
   result = durian.equilibrate(
       force_tol=PRERELAX_FORCE_TOL[np.dtype(precision.default_dtype())],
-      max_steps=min(cfg.equilibrate.max_steps, PRERELAX_MAX_STEPS))
+      max_steps=min(cfg.equilibrate.max_steps, PRERELAX_MAX_STEPS),
+      observers=[interrupt.observer()] if interrupt else ())
   log(f'pre-relaxed with Durian springs: {result.steps} steps, max force {result.max_force:.2e}')
   return np.asarray(result.position)
 
 
 def _settings(cfg: Config) -> dict:
-  """The minimiser's arguments of ``[equilibrate]``."""
+  """The minimiser's arguments of ``[equilibrate]``. Without a ``force_tol``,
+  a Morse-Witten run takes the precision's default or the smallest tolerance
+  its contact solve resolves, whichever is larger
+  (:func:`foam_md.precision.mw_force_tol_floor`; float32: 1e-4)."""
   eq = cfg.equilibrate
-  return dict(method=eq.method, force_tol=eq.force_tol, max_steps=eq.max_steps, chunk=eq.chunk,
+  force_tol = eq.force_tol
+  if force_tol is None and isinstance(cfg.model, MorseWitten):
+    dtype = precision.default_dtype()
+    tol = precision.solve_tol(dtype) if cfg.model.tol is None else cfg.model.tol
+    force_tol = max(precision.force_tol(dtype), precision.mw_force_tol_floor(tol))
+  return dict(method=eq.method, force_tol=force_tol, max_steps=eq.max_steps, chunk=eq.chunk,
               dt=eq.dt, step=eq.step)
 
 
@@ -84,15 +145,19 @@ def _trajectory(cfg: Config, out: Path, scene: Scene):
   return outputs.TrajectoryWriter(out / 'trajectory.extxyz', scene.to_atoms())
 
 
-def run_single(cfg: Config, out: Path, scene: Scene, log: Callable = print):
+def run_single(cfg: Config, out: Path, scene: Scene, log: Callable = print,
+               interrupt: Optional[Interrupt] = None):
   """Equilibrate ``scene`` once, writing every recorded frame (each
   ``frame_every`` steps, and each chunk's end) to the trajectory as the run
-  goes. Returns ``(results, history, timings)``."""
+  goes; ``interrupt`` stops it at a chunk end. Returns ``(results, history,
+  timings)``."""
   writer = _trajectory(cfg, out, scene)
   observers = []
   if writer is not None:
     observers.append(Observer(lambda report: writer.write_frames(report.frames)))
-  positions = start_positions(scene, cfg, log)
+  if interrupt is not None:
+    observers.append(interrupt.observer())
+  positions = start_positions(scene, cfg, log, interrupt)
   t = time.perf_counter()
   result = scene.equilibrate(positions, **_settings(cfg), observers=observers,
                              record_every=cfg.output.frame_every if writer else None)
@@ -102,21 +167,28 @@ def run_single(cfg: Config, out: Path, scene: Scene, log: Callable = print):
   return results, result.history, timings
 
 
-def _sweep_runs(cfg: Config, scene: Scene, base: Optional[Path], log: Callable):
+def _sweep_runs(cfg: Config, scene: Scene, base: Optional[Path], log: Callable,
+                interrupt: Optional[Interrupt]):
   """``(scene, value, energy kwargs, result)`` for each point of the sweep, in
-  order; a liquid-fraction sweep builds a scene per point."""
+  order; a liquid-fraction sweep builds a scene per point. ``interrupt``
+  stops the point in progress at a chunk end and skips the rest (a batch
+  runs to its end: it has no chunk ends to stop at)."""
   parameter, values = cfg.sweep.parameter, cfg.sweep.values
-  positions = start_positions(scene, cfg, log)
+  observers = [interrupt.observer()] if interrupt else []
+  positions = start_positions(scene, cfg, log, interrupt)
   if cfg.sweep.batch:
     results = scene.equilibrate_batch(positions, **_settings(cfg), r0=np.asarray(values, float))
     yield from ((scene, v, {'r0': v}, r) for v, r in zip(values, results))
     return
   for index, value in enumerate(values):
+    if index > 0 and interrupt is not None and interrupt.reason:
+      return
     if parameter == 'liquid_fraction' and index > 0:
       scene = build_scene(cfg, value, base)
-      positions = start_positions(scene, cfg, log)
+      positions = start_positions(scene, cfg, log, interrupt)
     kwargs = {'r0': value} if parameter == 'r0' else {}
-    yield scene, value, kwargs, scene.equilibrate(positions, **_settings(cfg), **kwargs)
+    yield scene, value, kwargs, scene.equilibrate(positions, **_settings(cfg),
+                                                  observers=observers, **kwargs)
 
 
 SWEEP_KEYS = ('converged', 'valid', 'steps', 'max_force', 'energy', 'positions', 'pressure',
@@ -124,14 +196,14 @@ SWEEP_KEYS = ('converged', 'valid', 'steps', 'max_force', 'energy', 'positions',
 
 
 def run_sweep(cfg: Config, out: Path, scene: Scene, log: Callable = print,
-              base: Optional[Path] = None):
+              base: Optional[Path] = None, interrupt: Optional[Interrupt] = None):
   """Equilibrate once per value of the ``[sweep]`` (``scene`` is that of the
   first value), writing one trajectory frame per point and ``sweep.csv``.
   Returns ``(results, history of the last point, timings)``."""
   parameter = cfg.sweep.parameter
   writer = _trajectory(cfg, out, scene)
   points, timings, t = [], {}, time.perf_counter()
-  for scene, value, kwargs, result in _sweep_runs(cfg, scene, base, log):
+  for scene, value, kwargs, result in _sweep_runs(cfg, scene, base, log, interrupt):
     timings.setdefault('first_run_with_compile', time.perf_counter() - t)
     point = {**_point(scene, result, **kwargs), parameter: value}
     if writer is not None:
@@ -168,18 +240,25 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
   scene = build_scene(cfg, first, base)
   timings = {'structure': time.perf_counter() - t}
   out = outputs.prepare_run_dir(out_dir, overwrite)
-  if sweep.parameter is None:
-    results, history, run_timings = run_single(cfg, out, scene, log)
-  else:
-    results, history, run_timings = run_sweep(cfg, out, scene, log, base)
-  t_out = time.perf_counter()
-  outputs.write_history(out / 'history.csv', history)
-  results.update(method=cfg.equilibrate.method, config=msgspec.to_builtins(cfg),
-                 config_path=None if config_path is None else str(config_path))
-  timings.update(run_timings, total_in_run=time.perf_counter() - t,
-                 output=time.perf_counter() - t_out)
-  results['timings'] = timings
-  outputs.write_json(out / 'results.json', results)
+  # the handlers stay until results.json is written: a signal never cuts an output
+  with Interrupt() as interrupt:
+    if sweep.parameter is None:
+      results, history, run_timings = run_single(cfg, out, scene, log, interrupt)
+    else:
+      results, history, run_timings = run_sweep(cfg, out, scene, log, base, interrupt)
+    results.update(interrupted=interrupt.signal is not None,
+                   signal=interrupt.signal and interrupt.signal.name)
+    if interrupt.signal is not None:
+      results['stop_reason'] = interrupt.reason
+      log(f'{interrupt.reason}: stopped after {results["steps"]} steps')
+    t_out = time.perf_counter()
+    outputs.write_history(out / 'history.csv', history)
+    results.update(method=cfg.equilibrate.method, config=msgspec.to_builtins(cfg),
+                   config_path=None if config_path is None else str(config_path))
+    timings.update(run_timings, total_in_run=time.perf_counter() - t,
+                   output=time.perf_counter() - t_out)
+    results['timings'] = timings
+    outputs.write_json(out / 'results.json', results)
   return results
 
 
@@ -187,11 +266,12 @@ def summary_line(results: dict, parameter: Optional[str] = None, evaluated: bool
   """One line on a run's end state (a sweep point's with ``parameter``);
   ``evaluated``: the run took no steps by request (``max_steps = 0``)."""
   head = f'{parameter} = {results[parameter]:.6g}: ' if parameter else ''
-  e = results['energy']
+  # + 0.0 turns a negative zero (a sum of -0.0 terms, no contacts) into 0: no "-0"
+  e = {k: v + 0.0 for k, v in results['energy'].items()}
   valid = 'valid' if results['valid'] else f'INVALID ({results["validity_reason"]})'
   done = 'evaluated' if evaluated else (
       f'{"converged" if results["converged"] else "NOT converged"} in {results["steps"]} steps')
   return (f'{head}{results["model"]}, {results["n_bubbles"]} bubbles: {done}, '
-          f'max force {results["max_force"]:.3e}, energy {e["total"]:.10g} '
+          f'max force {results["max_force"] + 0.0:.3e}, energy {e["total"]:.10g} '
           f'(contacts {e["contacts"]:.6g}, external {e["external"]:.6g}), '
           f'{len(results["contacts"])} contacts, {valid}')

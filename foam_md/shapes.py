@@ -126,32 +126,56 @@ def bubble_mesh(center, radius, directions, forces, displacements=None, subdivis
     dirs, label = units, np.full(len(units), -1)
     planes, heights = np.zeros((0, 3)), np.zeros(0)
 
-  # The facets stay pinned to the position while the centroid is put there:
-  # the planes are placed relative to the shape origin at heights + n.shift.
-  shift = np.zeros(3)
-  for _ in range(50):
-    radii, scale = _fit_volume(dirs, faces, label, planes, heights + planes @ shift,
-                               normals, loads, radius, target, sphere_scale)
-    vertices = radii[:, None] * dirs
-    new_shift = _centroid(vertices, faces)
-    converged = np.linalg.norm(new_shift - shift) <= 1e-13 * radius
-    shift = new_shift
-    if converged or not capped:
-      break
-
+  vertices, shift, scale = _centred_surface(dirs, faces, label, planes, heights, normals, loads,
+                                            radius, target, sphere_scale, iterate=capped)
   mesh = trimesh.Trimesh(vertices + (center - shift), faces, process=False)
-  face_label = label[faces]
-  on_facet = (face_label[:, 0] >= 0) & (face_label == face_label[:, :1]).all(axis=1)
-  # Map labels to contact indices; label -1 picks the appended -1.
-  face_facet = np.where(on_facet, np.append(pressed, -1)[face_label[:, 0]], -1)
   info = {
       'volume_correction': scale / sphere_scale - 1.0,
       'discretization_correction': sphere_scale - 1.0,
       'centroid_shift': shift,
       'displacements': displacements,
-      'face_facet': face_facet,
+      'face_facet': _face_facets(label, faces, pressed),
   }
   return mesh, info
+
+
+def _centred_surface(dirs, faces, label, planes, heights, directions, forces, radius, target,
+                     sphere_scale, iterate):
+  """Vertices of the volume-fitted surface, with its centroid found.
+
+  The facets stay pinned to the bubble position while the centroid is put
+  there: the planes [p, 3] are placed relative to the shape origin at
+  ``heights + planes @ shift``, which moves the centroid again, so this
+  iterates (up to 50 times, to 1e-13 R) when ``iterate``; once otherwise (no
+  planes: the shift does not change the surface).
+
+  Returns:
+    (vertices [m, 3] relative to the shape origin, shift [3] (centroid minus
+    origin), scale (radial scale of the free surface from ``_fit_volume``)).
+  """
+  shift = np.zeros(3)
+  for _ in range(50):
+    radii, scale = _fit_volume(dirs, faces, label, planes, heights + planes @ shift,
+                               directions, forces, radius, target, sphere_scale)
+    vertices = radii[:, None] * dirs
+    new_shift = _centroid(vertices, faces)
+    converged = np.linalg.norm(new_shift - shift) <= 1e-13 * radius
+    shift = new_shift
+    if converged or not iterate:
+      break
+  return vertices, shift, scale
+
+
+def _face_facets(label, faces, pressed):
+  """[F] index of the contact whose facet each face lies on, -1 elsewhere.
+
+  A face is on a facet when all three of its vertices carry that facet's
+  label (an index into ``pressed``, the contacts with force; -1 free surface).
+  """
+  face_label = label[faces]
+  on_facet = (face_label[:, 0] >= 0) & (face_label == face_label[:, :1]).all(axis=1)
+  # Map labels to contact indices; label -1 picks the appended -1.
+  return np.where(on_facet, np.append(pressed, -1)[face_label[:, 0]], -1)
 
 
 def _icosphere(subdivisions):

@@ -48,7 +48,7 @@ def run_all(quick, float32=False):
   import jax
   jax.config.update('jax_enable_x64', not float32)
   import jax.numpy as jnp
-  from foam_md import structures
+  from foam_md import bubbles, structures
   from foam_md.external import HarmonicCage
   from foam_md.models import Durian, MorseWitten
   from foam_md.morse_witten import morse_witten
@@ -58,7 +58,7 @@ def run_all(quick, float32=False):
   label = 'float32' if float32 else 'float64'
   # --- Morse-Witten solve tolerance and iterations: fcc crystal energy
   e_ref = analytic.fcc(0.2).energy
-  R, radii, box = structures.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
+  R, radii, box = bubbles.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
   Rj = jnp.asarray(R)
 
   def solve(model):
@@ -108,7 +108,7 @@ def run_all(quick, float32=False):
     return rows
   # --- Morse-Witten step tolerance: a displaced fcc crystal relaxed back to
   # force_tol 1e-10, energy per bubble against the analytic crystal
-  R, radii, box = structures.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
+  R, radii, box = bubbles.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
   R = R + np.random.default_rng(1).normal(scale=0.02, size=R.shape)
   for step_tol in ([0., 1e-3, 1e-1] if quick else [0., 1e-4, 1e-3, 1e-2, 1e-1]):
     scene = Scene(R, radii, box, MorseWitten(step_tol=step_tol))
@@ -120,7 +120,7 @@ def run_all(quick, float32=False):
                      note=f'{res.steps} FIRE steps, converged={res.converged}'))
   # --- neighbour-list skin: Durian random packing
   n = 300 if quick else 1000
-  R, radii, box = structures.to_arrays(structures.random_packing(n, 0.2, 0.1, seed=3))
+  R, radii, box = bubbles.to_arrays(structures.random_packing(n, 0.2, 0.1, seed=3))
   tight = Scene(R, radii, box, Durian()).equilibrate(force_tol=1e-12, max_steps=200000)
   for skin in ([0.05, 0.2, 0.8] if quick else [0.05, 0.1, 0.2, 0.4, 0.8]):
     sc = Scene(R, radii, box, Durian(), skin=skin)

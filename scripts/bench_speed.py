@@ -154,15 +154,15 @@ def worker(n, quick, models):
   import jax
   jax.config.update('jax_enable_x64', True)
   import numpy as np
-  from foam_md import structures
+  from foam_md import bubbles, structures
   from foam_md.scene import Scene
   if n == 13:
     atoms = structures.fcc_cluster(0.2)
-    R, radii, _ = structures.to_arrays(atoms)
+    R, radii, _ = bubbles.to_arrays(atoms)
     R[0] += [0.08, 0.05, -0.03]
     measure(13, None, R, radii, None, 'outer', [m for m in models if m != 'jax_md'], 0.)
   for lf in ((0.2, 0.1) if n != 13 else ()):
-    R, radii, box = structures.to_arrays(structures.random_packing(n, lf, 0.1, seed=0))
+    R, radii, box = bubbles.to_arrays(structures.random_packing(n, lf, 0.1, seed=0))
     relax_steps = (1000 if quick else 3000) if n <= 10_000 else 1000
     cache = Path(os.environ.get('TMPDIR', '/tmp')) / f'foam_md_bench_R_{n}_{lf}_{relax_steps}.npy'
     relax_s = 0.
@@ -193,10 +193,10 @@ def fcc_worker(m, quick):
   import jax
   jax.config.update('jax_enable_x64', True)
   import numpy as np
-  from foam_md import structures
+  from foam_md import bubbles, structures
   atoms = structures.fcc_crystal(0.2, (m, m, m))
   atoms.positions += np.random.default_rng(0).normal(scale=0.01, size=atoms.positions.shape)
-  R, radii, box = structures.to_arrays(atoms)
+  R, radii, box = bubbles.to_arrays(atoms)
   measure(len(R), 'fcc 0.2', R, radii, box, None, ['durian', 'morse_witten'], 0.)
   rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
   print(json.dumps({'n': len(R), 'peak_rss_bytes': rss}), flush=True)
@@ -296,7 +296,7 @@ def savings(quick):
   import jax
   jax.config.update('jax_enable_x64', True)
   import numpy as np
-  from foam_md import structures
+  from foam_md import bubbles, structures
   from foam_md.external import Gravity, HarmonicCage
   from foam_md.interaction import stateless
   from foam_md.scene import Scene
@@ -346,7 +346,7 @@ def savings(quick):
   from foam_md.equilibrate import Equilibrator
 
   slab_n = 1000 if not quick else 300
-  slab_R, slab_radii, slab_box = structures.to_arrays(structures.random_packing(slab_n, 0.2, 0.1, seed=2))
+  slab_R, slab_radii, slab_box = bubbles.to_arrays(structures.random_packing(slab_n, 0.2, 0.1, seed=2))
   slab_R = np.asarray(Scene(slab_R, slab_radii, slab_box, make_model('durian')).equilibrate(
       max_steps=300, force_tol=1e-6).position)
   slab_fixed = slab_R[:, 2] % slab_box[2, 2] < 0.75 * slab_box[2, 2]
@@ -361,7 +361,7 @@ def savings(quick):
                     with_s=a, without_s=b))
   n = 1000 if not quick else 300
   atoms = structures.random_packing(n, 0.2, 0.1, seed=1)
-  R, radii, box = structures.to_arrays(atoms)
+  R, radii, box = bubbles.to_arrays(atoms)
   sc = Scene(R, radii, box, make_model('durian'))
   a = step_time(sc, steps=500, chunk=500)
   frames = []

@@ -37,7 +37,7 @@ def run(quick, float32):
   import jax
   jax.config.update('jax_enable_x64', not float32)
   import jax.numpy as jnp
-  from foam_md import durian, morse_witten as mw, space, structures
+  from foam_md import bubbles, durian, morse_witten as mw, space, structures
   from foam_md.external import HarmonicCage
   from foam_md.models import Durian, MorseWitten
   from foam_md.scene import Scene
@@ -115,7 +115,7 @@ def run(quick, float32):
   first_invalid = None
   for phi in phis:
     atoms = structures.fcc_crystal(float(phi), (2, 2, 2))
-    R, radii, box = structures.to_arrays(atoms)
+    R, radii, box = bubbles.to_arrays(atoms)
     sp = space.periodic_space(box)
     e_fn, s_fn = mw.morse_witten(sp.displacement, radii)
     sol = jax.jit(s_fn)(jnp.asarray(R))

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 from scipy.optimize import minimize_scalar
 
-from foam_md import analytic, durian, external, space, structures
+from foam_md import analytic, bubbles, durian, external, space, structures
 from foam_md.walls import Wall
 
 K_D = 0.5   # default Durian spring constant gamma / 2
@@ -199,7 +199,7 @@ def test_hertz_exponent():
 # ------------------------------------------------- periodic crystals and images
 FCC_PHI = 0.2
 FCC = structures.fcc_crystal(FCC_PHI, (2, 2, 2))
-FCC_R, FCC_RADII, FCC_BOX = structures.to_arrays(FCC)
+FCC_R, FCC_RADII, FCC_BOX = bubbles.to_arrays(FCC)
 FCC_SPACE = space.periodic_space(FCC_BOX)
 FCC_ENERGY = jax.jit(durian.durian(FCC_SPACE.displacement, FCC_RADII, k=K_D))
 FCC_DELTA = 2. - structures.nn_distance(FCC_PHI)
@@ -237,7 +237,7 @@ def test_fcc_every_bubble_same_share_and_translation_invariance():
 def test_fcc_and_hcp_same_energy_at_same_spacing():
   # pairwise additivity: both have 12 neighbours at d, none in the next shells
   hcp = structures.hcp_crystal(FCC_PHI, (3, 3, 2))
-  R, radii, box = structures.to_arrays(hcp)
+  R, radii, box = bubbles.to_arrays(hcp)
   hcp_space = space.periodic_space(box)
   # the triclinic cell must be wide enough for the minimum image convention
   assert np.min(hcp_space.perpendicular_widths()) / 2 > 2.
@@ -249,7 +249,7 @@ def test_fcc_and_hcp_same_energy_at_same_spacing():
 # ---------------------------------------------------------- neighbour list path
 def test_neighbor_list_equals_all_pairs():
   atoms = structures.random_packing(64, 0.2, polydispersity=0.2, seed=11)
-  R, radii, box = structures.to_arrays(atoms)
+  R, radii, box = bubbles.to_arrays(atoms)
   side = np.diag(box)
   assert 2 * radii.max() < side.min() / 2  # minimum image is exact
   periodic = space.periodic_space(box)
@@ -272,7 +272,7 @@ def test_neighbor_list_equals_all_pairs():
 def test_cell_list_neighbor_list_on_fcc_108():
   # a box wide enough for jax-md's cell list (3 cells per side): the default path
   atoms = structures.fcc_crystal(FCC_PHI, (3, 3, 3))
-  R, radii, box = structures.to_arrays(atoms)
+  R, radii, box = bubbles.to_arrays(atoms)
   periodic = space.periodic_space(box)
   neighbor_fn, energy_fn = durian.durian_neighbor_list(
       periodic.displacement, periodic.side, radii, k=K_D)

@@ -21,7 +21,7 @@ from jax_md import space as jmd_space
 from scipy.optimize import brentq, minimize
 from scipy.spatial.transform import Rotation
 
-from foam_md import analytic, external, morse_witten as mw, physics, space, structures
+from foam_md import analytic, bubbles, external, morse_witten as mw, physics, space, structures
 from foam_md.walls import Wall
 
 PI = np.pi
@@ -359,15 +359,17 @@ def _pair(r):
 
 def test_two_bubbles_in_cage(pair_system):
   grad = pair_system['total_grad']
-  published = {0.5: 0.8476162, 0.9: 0.9580289, 0.99: 0.9947104}
+  # physics.md item 3: the Lambert W balance solved once and rounded to 7
+  # digits (our own numbers, not a published table): a regression anchor
+  rounded_ref = {0.5: 0.8476162, 0.9: 0.9580289, 0.99: 0.9947104}
   for r0 in (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99):
     # equilibrium of the foam_md energy + cage: net force on bubble 1 along x
     r = brentq(lambda r: float(grad(_pair(r), r0)[1, 0]), r0 + 1e-9, 1. - 1e-12,
                xtol=1e-15, rtol=1e-15)
     r_ref = analytic.morse_witten_cage(r0, K_P).position
     assert abs(r - r_ref) < 1e-8, (r0, r, r_ref)
-    if r0 in published:
-      assert abs(r - published[r0]) < 6e-8, (r0, r)
+    if r0 in rounded_ref:
+      assert abs(r - rounded_ref[r0]) < 6e-8, (r0, r)
     # at the Lambert W positions the net force on both bubbles vanishes
     g = np.asarray(grad(_pair(r_ref), r0))
     assert np.max(np.abs(g)) < 1e-11, (r0, np.max(np.abs(g)))   # solver tol 1e-12
@@ -395,7 +397,7 @@ def test_coincident_bubbles_are_finite_and_flagged(pair_system):
 def fcc_sweep():
   """fcc 2x2x2 (32 bubbles, all pairs) with the box as a traced argument."""
   atoms = structures.fcc_crystal(0.2, (2, 2, 2))
-  R, radii, box = structures.to_arrays(atoms)
+  R, radii, box = bubbles.to_arrays(atoms)
   frac = jnp.asarray(R @ np.linalg.inv(box))
   energy_fn, solve_fn = mw.morse_witten(general_periodic(np.diag(box)), radii)
 
@@ -436,10 +438,21 @@ def test_fcc_energy_and_pressure(fcc_sweep, phi):
 
 
 def test_fcc_surface_evolver_comparison(fcc_sweep):
-  # Hoehler & Cohen-Addad 2017 gas fractions 0.79, 0.81, 0.83
-  for phi, p_mw in ((0.21, 0.0721), (0.19, 0.1260), (0.17, 0.2079)):
+  # Surface Evolver fcc pressures, Hoehler & Cohen-Addad 2017 (Soft Matter 13,
+  # 1371), table 2: gas fraction 0.79 -> 0.07, 0.81 -> 0.13, 0.83 -> 0.20
+  # (two digits). physics.md states the deviation: Morse-Witten gives 0.0721,
+  # 0.1260, 0.2079, i.e. within 4 % of Surface Evolver at these forces.
+  evolver = {0.21: 0.07, 0.19: 0.13, 0.17: 0.20}
+  # physics.md's Morse-Witten column: this model's own solves, rounded to 4 digits
+  ours_rounded = {0.21: 0.0721, 0.19: 0.1260, 0.17: 0.2079}
+  for phi, p_se in evolver.items():
     sol, _, de_ds, _, volume = fcc_sweep(phi)
-    assert abs(-float(de_ds) / (3 * volume) - p_mw) < 5e-5
+    assert_good(sol)
+    p = -float(de_ds) / (3 * volume)
+    assert abs(p / p_se - 1) < 0.04, (1 - phi, p, p_se)
+    # and the stated deviation is what the model gives (as rounded in physics.md)
+    assert abs(p - ours_rounded[phi]) < 5e-5, (phi, p)
+    assert abs(p - analytic.fcc(phi).pressure) < 1e-9 * p
 
 
 def test_fcc_validity_limit(fcc_sweep):
@@ -459,7 +472,7 @@ def test_hcp_differs_from_fcc():
   # same 12 neighbours at the same distance, different angles: not pairwise
   phi = 0.2
   atoms = structures.hcp_crystal(phi, (3, 3, 2))
-  R, radii, box = structures.to_arrays(atoms)
+  R, radii, box = bubbles.to_arrays(atoms)
   periodic = space.periodic_space(box)
   assert np.min(periodic.perpendicular_widths()) / 2 > 2.1
   energy_fn, solve_fn = mw.morse_witten(periodic.displacement, radii)
@@ -525,14 +538,16 @@ def _capillary_forces(sol):
 def test_square_capillary(capillary):
   run = capillary
   zeros = jnp.zeros(6 + 16)
-  published = {-0.02: (0.19326, 0.11920), 0.01: (0.16293, 0.02970)}
+  # physics.md item 6: this model's solves rounded to 5 digits (the geometry is
+  # Ginot et al. 2019's; these are not their numbers): a regression anchor
+  rounded_ref = {-0.02: (0.19326, 0.11920), 0.01: (0.16293, 0.02970)}
   for x_a in (-0.02, 0.01):
     sol = run(x_a, zeros)
     assert_good(sol)
     f_wall, f_axial = _capillary_forces(sol)
     assert len(f_wall) == 16 and len(f_axial) == 4   # 4 pairs along the periodic train
-    np.testing.assert_allclose(f_wall, published[x_a][0], rtol=0, atol=5e-6)
-    np.testing.assert_allclose(f_axial, published[x_a][1], rtol=0, atol=5e-6)
+    np.testing.assert_allclose(f_wall, rounded_ref[x_a][0], rtol=0, atol=5e-6)
+    np.testing.assert_allclose(f_axial, rounded_ref[x_a][1], rtol=0, atol=5e-6)
     fw, fa, _ = analytic.square_capillary(x_a)
     np.testing.assert_allclose(f_wall, fw, rtol=1e-9)
     np.testing.assert_allclose(f_axial, fa, rtol=1e-9)
@@ -574,17 +589,21 @@ def test_capillary_contacts_open_and_close(capillary):
     np.testing.assert_allclose(np.asarray(warm.force), cold[x_to], rtol=0, atol=1e-10)
 
 
-def test_contact_beyond_candidate_margin_is_not_silently_dropped():
+@pytest.mark.parametrize('margin', [None, 0.1])
+def test_contact_beyond_candidate_margin_is_not_silently_dropped(margin):
   # Walls at x_w = -0.10 (f_wall ~ 0.4, inside the model's accurate range) bulge
   # each bubble's axial facets out by f_wall / 2pi ~ 0.064, so the axial
-  # contacts stay closed up to x_a = 0.0637 although the candidate margin
-  # (gap < 0.1) ends at x_a = 0.05. Beyond it the solve must either include
-  # the contact or flag the state; it must not return a wrong state as valid.
+  # contacts stay closed up to x_a = 0.0637. With margin 0.1 (gap < 0.1) the
+  # candidates end at x_a = 0.05: beyond it the solve must flag the state
+  # (edge_force), not return a wrong state as valid. With the default margin
+  # (0.2, candidates up to x_a = 0.1) the contact is a candidate throughout
+  # and every state is valid and right.
   x_w = -0.10
   walls = [Wall((1., 0., 0.), -(1 + x_w)), Wall((-1., 0., 0.), -(1 + x_w)),
            Wall((0., 1., 0.), -(1 + x_w)), Wall((0., -1., 0.), -(1 + x_w))]
   n = 4
-  _, solve_fn = mw.morse_witten(general_periodic([30., 30., 8.]), np.ones(n), walls=walls)
+  kw = {} if margin is None else {'margin': margin}
+  _, solve_fn = mw.morse_witten(general_periodic([30., 30., 8.]), np.ones(n), walls=walls, **kw)
 
   @jax.jit
   def run(x_a):
@@ -596,20 +615,27 @@ def test_contact_beyond_candidate_margin_is_not_silently_dropped():
   assert 0.063 < x_close < 0.064
   # controls: well inside the margin, and open beyond the closing spacing
   assert bool(run(0.03).valid) and bool(run(0.065).valid)
-  wrong = []
+  flagged = []
   for x_a in (0.03, 0.044, 0.051, 0.055, 0.06, 0.065):
     sol = run(x_a)
     fw, fa, _ = analytic.square_capillary(x_a, x_w)
     f_wall, f_axial = _capillary_forces(sol)
-    if not bool(sol.valid):
-      continue   # flagged: acceptable
+    beyond = margin is not None and 0.05 < x_a < x_close
+    if beyond:
+      # the closed axial contact is not a candidate: flagged, by edge_force
+      assert not bool(sol.valid) and bool(sol.edge_force), x_a
+      assert bool(sol.converged) and not bool(sol.at_limit)
+      flagged.append(x_a)
+      continue
+    assert bool(sol.valid), (margin, x_a)
     assert float(sol.max_residual) <= TOL
-    if not (np.allclose(f_wall, fw, rtol=1e-9) and len(f_axial) == n
-            and np.allclose(f_axial, fa, rtol=1e-9, atol=1e-14)) and not (
-            fa == 0 and len(f_axial) == 0 and np.allclose(f_wall, fw, rtol=1e-9)):
-      wrong.append(f'x_a={x_a}: valid=True with f_wall={f_wall[0]:.6f} f_axial={list(f_axial)} '
-                   f'but the model gives f_wall={fw:.6f} f_axial={fa:.6f}')
-  assert not wrong, '; '.join(wrong)
+    np.testing.assert_allclose(f_wall, fw, rtol=1e-9)
+    if fa > 0:
+      assert len(f_axial) == n
+      np.testing.assert_allclose(f_axial, fa, rtol=1e-9)
+    else:
+      assert np.all(f_axial == 0)
+  assert flagged == ([] if margin is None else [0.051, 0.055, 0.06])
 
 
 # =========================================== random clusters vs dense SciPy
@@ -711,7 +737,7 @@ def test_random_cluster_against_dense_scipy_solve(cluster_system, seed):
 def test_random_periodic_packing_against_dense_scipy_solve():
   # a relaxed polydisperse packing, solved on the neighbour-list path
   atoms = structures.random_packing(32, 0.25, polydispersity=0.2, seed=0)
-  R, radii, box = structures.to_arrays(atoms)
+  R, radii, box = bubbles.to_arrays(atoms)
   side = np.diag(box)
   R = np.mod(durian_relax(R, radii, box=side), side)
   # minimum image exact for every candidate pair

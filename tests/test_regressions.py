@@ -5,7 +5,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from foam_md import structures
+from foam_md import bubbles, structures
 from foam_md.equilibrate import Equilibrator
 from foam_md.external import HarmonicCage
 from foam_md.interaction import stateless
@@ -40,7 +40,7 @@ def test_two_periodic_durian_scenes_with_cell_lists_in_one_process():
   pair = Scene(structures.bubble_pair(2.0).positions, 1.0, model=MorseWitten(),
                externals=[HarmonicCage(r0=0.9)])
   assert pair.equilibrate(force_tol=1e-10).converged
-  R, radii, box = structures.to_arrays(structures.random_packing(300, 0.2, 0.1, seed=3))
+  R, radii, box = bubbles.to_arrays(structures.random_packing(300, 0.2, 0.1, seed=3))
   tight = Scene(R, radii, box, Durian()).equilibrate(force_tol=1e-12, max_steps=200000)
   assert tight.converged
   for skin in (0.05, 0.8):
@@ -58,7 +58,7 @@ def test_runs_and_evaluations_with_neighbour_lists_compile_once():
   # jax-md puts a new cell-list object (a static pytree field) into every list
   # it allocates; a jitted chunk handed a fresh list compiled again on every
   # run (1-2 s each). Lists for new runs are now the last one updated.
-  R, radii, box = structures.to_arrays(structures.random_packing(200, 0.2, 0.1, seed=4))
+  R, radii, box = bubbles.to_arrays(structures.random_packing(200, 0.2, 0.1, seed=4))
   scene = Scene(R, radii, box, Durian())
   eq = scene.equilibrator(chunk=20)
   for _ in range(3):

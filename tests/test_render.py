@@ -1,4 +1,5 @@
 """Pictures of runs: render_path backends, cross-sections, plot_run (foam_md.render, foam_md.plots)."""
+import importlib.util
 import json
 import shutil
 import warnings
@@ -7,9 +8,11 @@ import ase
 import ase.io
 import numpy as np
 import pytest
+import trimesh
+from matplotlib.colors import rgb_to_hsv, to_rgb
 from matplotlib.image import imread
 
-from foam_md import plots, render
+from foam_md import plots, render, shapes
 from foam_md.physics import single_contact_displacement
 from foam_md.errors import FoamInputError
 
@@ -87,12 +90,32 @@ def test_trajectory_without_results_draws_spheres(run_dir, tmp_path):
                                     backend='matplotlib', size=(300, 300)))
 
 
+def colour_pixels(path):
+  """(orange, blue) pixel masks: the fixed and the free bubbles' colours."""
+  hsv = rgb_to_hsv(imread(path)[..., :3])
+  saturated = hsv[..., 1] > 0.25
+  fixed_hue, free_hue = (rgb_to_hsv(np.array(to_rgb(c)))[0] for c in (render.FIXED_COLOUR, render.FREE_COLOUR))
+  return (saturated & (np.abs(hsv[..., 0] - fixed_hue) < 0.05),
+          saturated & (np.abs(hsv[..., 0] - free_hue) < 0.06))
+
+
 def test_pyvista_backend(run_dir, tmp_path):
+  # CI installs .[all], which has pyvista: skipped only where it is missing,
+  # and where it is installed it must render (VTK off-screen, EGL)
+  pytest.importorskip('pyvista', reason='pyvista is not installed (extra "render")')
   usable, reason = render.pyvista_status()
-  if not usable:
-    pytest.skip(f'pyvista cannot render off-screen here: {reason}')
+  assert usable, f'pyvista is installed but cannot render off-screen: {reason}'
   out = render.render_path(run_dir, tmp_path / 'foam.png', backend='pyvista', size=(300, 300))
   assert_picture(out)
+  # what it must show: one fixed bubble (orange) of three, the others free (blue)
+  orange, blue = colour_pixels(out)
+  assert 0.2 < orange.sum() / (orange.sum() + blue.sum()) < 0.7, (orange.sum(), blue.sum())
+  results = json.loads((run_dir / 'results.json').read_text())
+  results['fixed'] = [False, False, False]
+  (run_dir / 'results.json').write_text(json.dumps(results))
+  free = render.render_path(run_dir, tmp_path / 'free.png', backend='pyvista', size=(300, 300))
+  orange, blue = colour_pixels(free)
+  assert orange.sum() == 0 and blue.sum() > 1000
 
 
 def test_auto_backend_and_uncapped(run_dir, tmp_path):
@@ -103,6 +126,8 @@ def test_auto_backend_and_uncapped(run_dir, tmp_path):
   assert_picture(out)
   # It falls back, with a warning, only where pyvista cannot render.
   assert any('pyvista not used' in str(w.message) for w in caught) == (not usable)
+  if importlib.util.find_spec('pyvista') is not None:
+    assert usable   # installed: auto must use it
   # pyvista writes no PDF, so 'auto' draws that with matplotlib.
   pdf = render.render_path(run_dir, tmp_path / 'foam.pdf', size=(300, 300))
   assert pdf.read_bytes().startswith(b'%PDF')
@@ -116,6 +141,48 @@ def test_cross_section_of_bubble_against_wall(run_dir, tmp_path):
     render.render_path(run_dir, tmp_path / 'none.png', cross_section=([0, 1, 0], 5.0))
   with pytest.raises(FoamInputError, match='cross_section must be'):
     render.render_path(run_dir, tmp_path / 'bad.png', cross_section=[0, 1, 0])
+
+
+def dark_segments(path, min_length=8):
+  """Horizontal runs of black pixels, grouped over adjacent rows:
+  [(row, first column, last column)], the axes frame left out."""
+  dark = imread(path)[..., :3].max(axis=2) < 0.15
+  found = []
+  for r, row in enumerate(dark):
+    edges = np.diff(np.concatenate([[0], row.astype(int), [0]]))
+    for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+      if min_length <= b - a < 0.5 * dark.shape[1]:
+        if found and found[-1][-1][0] == r - 1 and abs(found[-1][-1][1] - a) <= 1:
+          found[-1].append((r, a, b - 1))
+        else:
+          found.append([(r, a, b - 1)])
+  # a drawn line (2.4 pt) is several rows thick; a minus sign in a tick label is not
+  return [(np.mean([s[0] for s in g]), min(s[1] for s in g), max(s[2] for s in g))
+          for g in found if len(g) >= 2]
+
+
+def test_cross_section_shows_the_facets_where_they_are(run_dir, tmp_path):
+  # section y = 0 (x across, z up): the facet of bubble 0 on the lid z = 0
+  # (centred at x = 0) and the film of the pressed pair at
+  # z = -3.5 + (1 + x) (centred at x = 3) are straight black segments, the
+  # mesh's facet chords, at the right places (found in the pixels)
+  out = render.render_path(run_dir, tmp_path / 'section.png', cross_section=([0, -1, 0], 0.0),
+                           subdivisions=4, size=(800, 600))
+  segments = dark_segments(out)
+  assert len(segments) == 2, segments
+  (row_lid, a0, b0), (row_film, a1, b1) = sorted(segments)
+  scale = ((a1 + b1) / 2 - (a0 + b0) / 2) / 3.0       # pixels per R0, equal aspect
+  assert scale > 30
+  x = single_contact_displacement(0.3)
+  assert (row_film - row_lid) / scale == pytest.approx(2.5 - x, abs=3 / scale)
+  # each segment is as long as its facet's chord in the plane y = 0 (+ line caps)
+  meshes = shapes.scene_meshes(json.loads((run_dir / 'results.json').read_text()), subdivisions=4)
+  for mesh, (a, b) in ((meshes[0], (a0, b0)), (meshes[1], (a1, b1))):
+    lines = trimesh.intersections.mesh_plane(mesh, [0, -1, 0], [0, 0, 0])
+    faces = trimesh.intersections.mesh_plane(mesh, [0, -1, 0], [0, 0, 0], return_faces=True)[1]
+    chord = lines[mesh.face_attributes['facet'][faces] >= 0][..., 0]
+    assert np.ptp(chord) > 0.3
+    assert (b - a) / scale == pytest.approx(np.ptp(chord), abs=5 / scale)
 
 
 def test_render_refuses_to_overwrite(run_dir, tmp_path):

@@ -30,6 +30,59 @@ def facet_vertices(mesh, info, c):
   return mesh.vertices[np.unique(mesh.faces[info['face_facet'] == c])]
 
 
+def green_reference(c):
+  """G from physics.md, written out here (not foam_md.physics.green):
+  -(1/4pi) [1/2 + (4/3) cos + cos ln(sin^2(theta/2))], sin^2(theta/2) = (1 - cos)/2."""
+  c = np.asarray(c, dtype=float)
+  with np.errstate(divide='ignore', invalid='ignore'):
+    return -(0.5 + 4 / 3 * c + c * np.log((1 - c) / 2)) / (4 * np.pi)
+
+
+def test_green_reference_values():
+  # physics.md: G(60) = -0.0376815, G(90) = -1/8pi, G(120) = 0.0018164, G(180) = 5/24pi
+  np.testing.assert_allclose(green_reference(np.cos(np.radians([60, 90, 120, 180]))),
+                             [-0.0376815, -1 / (8 * np.pi), 0.0018164, 5 / (24 * np.pi)],
+                             rtol=0, atol=5e-8)
+
+
+SKEW = np.array([[1.0, 0, 0], [0, 0.6, 0.8]])
+
+
+@pytest.mark.parametrize('capped', [True, False])
+@pytest.mark.parametrize('case', ['wall', 'plates', 'fcc', 'skew'])
+@pytest.mark.parametrize('f', FORCES)
+def test_free_surface_is_the_closed_form(case, f, capped):
+  # every free-surface vertex at s r(u) u from the shape origin, with
+  # r(u) = R - sum_c f_c G(u . n_c) and s the one radial volume scale; a
+  # flipped, doubled or missing Green's function fails at 1e-12
+  directions = SKEW if case == 'skew' else CONTACTS[case]
+  radius, forces = 1.3, np.full(len(directions), f)
+  mesh, info = shapes.bubble_mesh(CENTRE, radius, directions, forces, capped=capped, subdivisions=3)
+  origin = CENTRE - info['centroid_shift']
+  scale = (1 + info['volume_correction']) * (1 + info['discretization_correction'])
+  assert abs(scale - 1) < 0.02
+  v = mesh.vertices - origin
+  r = np.linalg.norm(v, axis=1)
+  on_facet = np.zeros(len(v), bool)
+  on_facet[np.unique(mesh.faces[info['face_facet'] >= 0])] = True
+  assert on_facet.any() == capped
+  closed_form = scale * (radius - green_reference((v / r[:, None]) @ directions.T) @ forces)
+  free = ~on_facet
+  exact = np.abs(r - closed_form) <= 1e-12
+  # the only others: the raw surface's vertices at the contact points, where
+  # r(u) is singular (foam_md floors 1 - cos at 1e-15, and clips r at R/2)
+  singular = free & ~exact
+  assert np.all(np.max((v[singular] / r[singular, None]) @ directions.T, axis=1) > 1 - 1e-12)
+  assert singular.sum() <= (0 if capped else len(directions))
+  assert (free & exact).sum() >= 400
+  # pinned facets: at R + x_c from the bubble's position along n_c
+  heights = radius + info['displacements']
+  for c, n in enumerate(directions):
+    if capped:
+      np.testing.assert_allclose(facet_vertices(mesh, info, c) @ n - CENTRE @ n, heights[c],
+                                 rtol=0, atol=1e-9)
+
+
 def test_facet_displacements_match_analytic_cases():
   # (the Lambert W laws of foam_md.analytic invert the displacements)
   for f in FORCES:
@@ -67,7 +120,7 @@ def test_facets_are_flat_at_their_displacement(case, f):
     heights = facet_vertices(mesh, info, c) @ n - CENTRE @ n
     # Flat, and where the plane of R + x from the final centre lies.
     assert np.ptp(heights) < 1e-6
-    assert abs(heights.mean() - (1 + x)) < 1e-3
+    np.testing.assert_allclose(heights, 1 + x, rtol=0, atol=1e-9)
     # The whole core of the facet is on it, and no point of the bubble
     # crosses the plane.
     all_heights = (mesh.vertices - CENTRE) @ n
@@ -85,7 +138,7 @@ def test_facets_of_a_pressed_pair_coincide(f):
   lower, lower_info = shapes.bubble_mesh(-(1 + x) * up, 1.0, [up], [f], [x])
   upper, upper_info = shapes.bubble_mesh((1 + x) * up, 1.0, [-up], [f], [x])
   for mesh, info in ((lower, lower_info), (upper, upper_info)):
-    assert np.abs(facet_vertices(mesh, info, 0)[:, 2]).max() < 1e-3
+    assert np.abs(facet_vertices(mesh, info, 0)[:, 2]).max() < 1e-9
   # The capping moves each centroid by a few 1e-4 to 1e-3 R, towards the film;
   # placing the meshes by centroid alone would open the film by twice that.
   shift = lower_info['centroid_shift'] @ up
@@ -102,7 +155,7 @@ def test_facets_of_unequal_bubbles_coincide():
   big, big_info = shapes.bubble_mesh(CENTRE + distance * n, radii[1], [-n], [f])
   film = CENTRE @ n + radii[0] + x_i
   for mesh, info, radius in ((small, small_info, radii[0]), (big, big_info, radii[1])):
-    assert np.abs(facet_vertices(mesh, info, 0) @ n - film).max() < 1e-3
+    assert np.abs(facet_vertices(mesh, info, 0) @ n - film).max() < 1e-9
     assert mesh.volume == pytest.approx(4 / 3 * np.pi * radius**3, rel=1e-3)
 
 
@@ -148,7 +201,7 @@ def test_scene_meshes_names_shapes_and_fixed():
   # Every bubble here has one facet, on the wall or on the shared film at z = 0.
   for mesh in meshes:
     facet = mesh.vertices[np.unique(mesh.faces[mesh.face_attributes['facet'] >= 0])]
-    assert len(facet) and np.abs(facet[:, 2]).max() < 1e-3
+    assert len(facet) and np.abs(facet[:, 2]).max() < 1e-9
   # Without x the displacements come from the forces: the same here.
   for contact in results['contacts']:
     contact.pop('x_i'), contact.pop('x_j', None)
@@ -179,6 +232,24 @@ def test_export_roundtrip(tmp_path, suffix):
     assert [line.split()[1] for line in path.read_text().splitlines() if line.startswith('o ')] == \
         ['bubble_0', 'bubble_1', 'bubble_2']
   assert sorted(p.name for p in tmp_path.iterdir()) == [f'foam{suffix}']
+  # vertex by vertex (and face by face) against the meshes that were written
+  expected = shapes.scene_meshes(pair_results(), subdivisions=2)
+  if isinstance(loaded, trimesh.Scene):
+    for mesh in expected:
+      name = mesh.metadata['name']
+      transform, geometry = loaded.graph[name]
+      got = trimesh.transform_points(loaded.geometry[geometry].vertices, transform)
+      np.testing.assert_allclose(got, mesh.vertices, rtol=0, atol=1e-6)   # float32 buffers
+      np.testing.assert_array_equal(loaded.geometry[geometry].faces, mesh.faces)
+  else:
+    offsets = np.cumsum([0] + [len(m.vertices) for m in expected])
+    assert len(loaded.vertices) == offsets[-1]
+    tol = 1e-6 if suffix == '.ply' else 1e-7
+    for k, mesh in enumerate(expected):
+      np.testing.assert_allclose(loaded.vertices[offsets[k]:offsets[k + 1]], mesh.vertices,
+                                 rtol=0, atol=tol)
+    np.testing.assert_array_equal(loaded.faces, np.concatenate(
+        [m.faces + offsets[k] for k, m in enumerate(expected)]))
 
 
 def test_export_refuses_to_overwrite_and_unknown_formats(tmp_path):

@@ -9,13 +9,13 @@ import jax
 import jax.numpy as jnp
 from jax_md import quantity, space as jmd_space
 
-from foam_md import durian, morse_witten, structures
+from foam_md import bubbles, durian, morse_witten, structures
 from foam_md.models import Durian, MorseWitten
 from foam_md.scene import Scene
 
 
 def _relaxed(atoms, model, seed):
-  R, radii, box = structures.to_arrays(atoms)
+  R, radii, box = bubbles.to_arrays(atoms)
   R = R + np.random.default_rng(seed).normal(scale=0.04, size=R.shape)
   # Durian springs first: a random start overlaps past the Morse-Witten range
   R = Scene(R, radii, box, Durian()).equilibrate(force_tol=1e-6).position

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from hypothesis import HealthCheck, given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
-from foam_md import analytic, durian, morse_witten as mw, physics, space, structures
+from foam_md import analytic, bubbles, durian, morse_witten as mw, physics, space, structures
 
 FREE = space.free_space()
 FLAGS = ('at_limit', 'negative_curvature', 'overflow', 'edge_force')
@@ -37,9 +37,49 @@ def assert_all_finite(sol, e, g):
                            f'of them candidate contacts)')
 
 
-def assert_flags_consistent(sol):
-  failed = bool(~sol.converged) or any(bool(getattr(sol, k)) for k in FLAGS)
-  assert bool(sol.valid) == (not failed)
+def kkt_report(R, sol):
+  """(KKT residual, lowest curvature, largest force) of the solved forces,
+  computed in NumPy from the positions (every pair, candidate or not) and the
+  physics.md formulas, independent of the solver's flags: with g = dPhi/df,
+  max(|f g| for f > 0, |g| for f > 0, -g for f = 0), and the lowest
+  eigenvalue of the Hessian of Phi on the carrying contacts (the sum over
+  bubbles of psi''(f_c) delta_cc' + G(theta_cc'))."""
+  R = np.asarray(R)
+  n = len(R)
+  F = force_matrix(sol, n)
+  gap, f = reference_gap(R, F)        # gap = -g
+  g = -gap
+  carrying = f > 0
+  kkt = max(np.max(np.abs(g[carrying]), initial=0.), np.max(np.abs(f * g), initial=0.),
+            np.max(-g[~carrying], initial=0.))
+  # Hessian of Phi on the carrying contacts: each contact gets psi'' from
+  # both of its bubbles, pairs of contacts of one bubble couple through G
+  i, j = np.triu_indices(n, 1)
+  active = np.flatnonzero(carrying)
+  H = np.zeros((len(active), len(active)))
+  for b in range(n):
+    own = [k for k, c in enumerate(active) if b in (i[c], j[c])]
+    if not own:
+      continue
+    other = [j[active[k]] if i[active[k]] == b else i[active[k]] for k in own]
+    u = R[other] - R[b]
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+    Hb = physics.green(u @ u.T)
+    fb = f[active[own]]
+    np.fill_diagonal(Hb, (np.log(8 * np.pi / fb) - 11 / 6) / (4 * np.pi))
+    H[np.ix_(own, own)] += Hb
+  curvature = np.linalg.eigvalsh(H).min() if len(active) else np.inf
+  return kkt, curvature, np.max(f, initial=0.)
+
+
+def assert_valid_iff_kkt(R, sol, tol=1e-11):
+  """valid <=> the forces solve the model: KKT residual <= tol, convex at
+  the solution, below the convexity cap (all pairs are candidates here, so
+  no overflow)."""
+  kkt, curvature, f_max = kkt_report(R, sol)
+  solved = kkt <= tol and curvature > 0 and f_max < physics.CONVEXITY_LIMIT * (1 - 1e-7)
+  assert bool(sol.valid) == solved, (bool(sol.valid), kkt, curvature, f_max)
+  return kkt, f_max
 
 
 def pair_positions(d, axis=(0.6, 0., 0.8)):
@@ -100,7 +140,9 @@ def test_nearly_coincident_bubbles(pair_run):
     sol, e, g = pair_run(pair_positions(d))
     assert_all_finite(sol, e, g)
     assert not bool(sol.valid) and bool(sol.at_limit), d
-    assert_flags_consistent(sol)
+    # independently: the cap force leaves closure far from satisfied
+    kkt, _, f_max = kkt_report(pair_positions(d), sol)
+    assert kkt > 0.1 and f_max == pytest.approx(physics.CONVEXITY_LIMIT, rel=1e-5), (d, kkt)
     assert 0. < float(sol.force[0]) <= physics.CONVEXITY_LIMIT
 
 
@@ -192,7 +234,7 @@ def _float32_run(displacement, radii, R):
 
 
 def test_float32_fcc_crystal():
-  R, radii, box = structures.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
+  R, radii, box = bubbles.to_arrays(structures.fcc_crystal(0.2, (2, 2, 2)))
   with jax.enable_x64(False):
     displacement = space.periodic_space(box).displacement
   sol, e, g = _float32_run(displacement, radii, R)
@@ -263,30 +305,21 @@ def force_matrix(sol, n):
 
 
 CUBE = np.array([[a, b, c] for a in (0., 1.) for b in (0., 1.) for c in (0., 1.)])
+ACCURATE = {'valid_with_contacts': 0, 'accurate': 0, 'examples': 0}
 
 
-@settings(max_examples=30, deadline=None, derandomize=True, database=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-@given(jitter=hnp.arrays(np.float64, (N_RANDOM, 3), elements=st.floats(-0.3, 0.3)),
-       spacing=st.one_of(st.floats(1.75, 2.15), st.floats(0., 2.4)),
-       perm=st.permutations(range(N_RANDOM)))
-def test_random_configurations(random_run, jitter, spacing, perm):
-  # a jittered 2x2x2 cube of bubbles: from coincident to barely touching
-  R = CUBE * spacing + jitter
+def _check_random(random_run, R, perm):
   sol, e, g = random_run(jnp.asarray(R))
   assert_all_finite(sol, e, g)
-  assert_flags_consistent(sol)
   force = np.asarray(sol.force)
-  assert np.all(force >= 0) and np.all(force <= physics.CONVEXITY_LIMIT)
+  assert np.all(force >= 0)
   assert np.max(np.abs(np.asarray(g).sum(0))) <= 1e-9 * max(1., np.max(np.abs(g)))
+  # valid exactly when the forces solve the model (NumPy, every pair)
+  kkt, f_max = assert_valid_iff_kkt(R, sol)
   if bool(sol.valid):
     assert float(sol.max_residual) <= 1e-12
     assert float(e) >= 0.
     assert abs(float(e) - float(np.sum(sol.bubble_energy))) <= 1e-10 * max(float(e), 1e-12)
-    # KKT conditions of the full model, every pair (candidate or not), in NumPy
-    gap, f = reference_gap(R, force_matrix(sol, N_RANDOM))
-    assert np.all(np.abs(gap[f > 0]) <= 1e-11)
-    assert np.all(gap[f == 0] <= 1e-11)
   # the same foam with the bubbles in another order
   perm = np.asarray(perm)
   sol_p, e_p, g_p = random_run(jnp.asarray(R[perm]))
@@ -298,3 +331,41 @@ def test_random_configurations(random_run, jitter, spacing, perm):
                                rtol=1e-9, atol=1e-14)
     np.testing.assert_allclose(np.asarray(g_p), np.asarray(g)[perm], rtol=0,
                                atol=1e-9 * max(1., np.max(np.abs(g))))
+  return sol, f_max
+
+
+RANDOM_SETTINGS = dict(deadline=None, derandomize=True, database=None,
+                       suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                              HealthCheck.too_slow])
+
+
+@settings(max_examples=30, **RANDOM_SETTINGS)
+@given(jitter=hnp.arrays(np.float64, (N_RANDOM, 3), elements=st.floats(-0.06, 0.06)),
+       spacing=st.floats(1.86, 2.02),
+       perm=st.permutations(range(N_RANDOM)))
+def _accurate_configurations(random_run, jitter, spacing, perm):
+  # a jittered 2x2x2 cube of bubbles in the model's accurate range
+  sol, f_max = _check_random(random_run, CUBE * spacing + jitter, perm)
+  ACCURATE['examples'] += 1
+  if bool(sol.valid) and f_max > 0:
+    ACCURATE['valid_with_contacts'] += 1
+    ACCURATE['accurate'] += f_max <= 0.8
+
+
+def test_random_configurations_in_the_accurate_range(random_run):
+  ACCURATE.update(valid_with_contacts=0, accurate=0, examples=0)
+  _accurate_configurations(random_run)
+  # the strategy must reach what it is about: valid states, with contacts,
+  # forces in 0 < f <= 0.8
+  assert ACCURATE['examples'] >= 30 and ACCURATE['valid_with_contacts'] >= 25, ACCURATE
+  assert ACCURATE['accurate'] >= 20, ACCURATE
+
+
+@settings(max_examples=12, **RANDOM_SETTINGS)
+@given(jitter=hnp.arrays(np.float64, (N_RANDOM, 3), elements=st.floats(-0.3, 0.3)),
+       spacing=st.floats(0., 2.4),
+       perm=st.permutations(range(N_RANDOM)))
+def test_random_configurations_far_outside(random_run, jitter, spacing, perm):
+  # from coincident to barely touching: finite, and flagged exactly when the
+  # forces do not solve the model
+  _check_random(random_run, CUBE * spacing + jitter, perm)

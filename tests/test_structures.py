@@ -1,13 +1,11 @@
-"""Tests for foam_md.structures: lattice geometry, liquid fractions, IO, errors."""
+"""Tests for foam_md.structures: lattice geometry, liquid fractions, errors."""
 import itertools
 
-import ase.io
 import numpy as np
 import pytest
-from ase import Atoms
 from ase.neighborlist import neighbor_list
 
-from foam_md import structures
+from foam_md import bubbles, structures
 from foam_md.errors import FoamInputError
 
 FRACTIONS = [0.05, 0.151, 0.2, 1 - np.pi / (3 * np.sqrt(2)), 0.36]
@@ -53,7 +51,7 @@ def test_crystal_liquid_fraction_from_box_volume(crystal, repeat):
     assert radii.dtype == np.float64 and np.all(radii == 1.0)
     gas = len(atoms) * 4 / 3 * np.pi / abs(np.linalg.det(atoms.cell[:]))
     assert abs(1 - gas - phi) < 1e-12
-    assert abs(structures.liquid_fraction(radii, atoms.cell[:]) - phi) < 1e-12
+    assert abs(bubbles.liquid_fraction(radii, atoms.cell[:]) - phi) < 1e-12
 
 
 def test_crystal_cells():
@@ -88,7 +86,7 @@ def test_thirteen_cell(cluster):
   assert np.all(atoms.positions[0] == 0.0)
   np.testing.assert_allclose(np.linalg.norm(atoms.positions[1:], axis=1), d,
                              rtol=1e-12)
-  mask = structures.outer_mask(atoms.positions)
+  mask = bubbles.outer_mask(atoms.positions)
   assert mask.dtype == bool and not mask[0] and mask[1:].all()
   np.testing.assert_allclose(cluster(spacing=2.1).positions,
                              atoms.positions * 2.1 / d, atol=1e-12)
@@ -141,7 +139,7 @@ def test_shells_cut_a_sphere():
   _, counts = np.unique(radial, return_counts=True)
   assert list(counts) == [1, 12, 6, 2, 18, 12, 6]
   # Only the centre and the first shell have all 12 contacts inside the cut.
-  assert np.sum(~structures.outer_mask(fcc.positions)) == 13
+  assert np.sum(~bubbles.outer_mask(fcc.positions)) == 13
 
 
 @pytest.mark.parametrize('cluster', CLUSTERS)
@@ -167,7 +165,7 @@ def test_bubble_pair():
   assert not pair.pbc.any()
   default = structures.bubble_pair()
   np.testing.assert_allclose(default.positions, [[-1, 0, 0], [1, 0, 0]])
-  assert structures.outer_mask(default.positions).all()
+  assert bubbles.outer_mask(default.positions).all()
   with pytest.raises(FoamInputError, match='axis'):
     structures.bubble_pair(axis=(0, 0, 0))
 
@@ -182,12 +180,12 @@ def test_random_packing():
   side = atoms.cell.lengths()[0]
   np.testing.assert_allclose(atoms.cell[:], side * np.eye(3), rtol=0, atol=0)
   assert np.all((atoms.positions >= 0) & (atoms.positions < side))
-  _, radii, box = structures.to_arrays(atoms)
-  assert abs(structures.liquid_fraction(radii, box) - 0.3) < 1e-12
+  _, radii, box = bubbles.to_arrays(atoms)
+  assert abs(bubbles.liquid_fraction(radii, box) - 0.3) < 1e-12
 
   mono = structures.random_packing(50, 0.25, radius=1.5)
   assert np.all(mono.arrays['radius'] == 1.5)
-  assert abs(structures.liquid_fraction(mono.arrays['radius'], mono.cell[:])
+  assert abs(bubbles.liquid_fraction(mono.arrays['radius'], mono.cell[:])
              - 0.25) < 1e-12
 
 
@@ -198,84 +196,6 @@ def test_random_packing_polydispersity():
   assert np.all(radii > 0)
   # Standard error of the sample relative std is about 0.2 / sqrt(2 n) = 0.003.
   assert abs(np.std(radii) / np.mean(radii) - 0.2) < 0.015
-
-
-def test_extxyz_roundtrip_keeps_radius(tmp_path):
-  crystal = structures.hcp_crystal(0.2, repeat=(2, 1, 1), radius=1.2)
-  ase.io.write(tmp_path / 'crystal.extxyz', crystal)
-  back = structures.read_structure(tmp_path / 'crystal.extxyz')
-  assert back.get_chemical_symbols() == ['X'] * len(crystal)
-  np.testing.assert_allclose(back.positions, crystal.positions, atol=1e-7)
-  np.testing.assert_allclose(back.cell[:], crystal.cell[:], atol=1e-7)
-  assert back.arrays['radius'].dtype == np.float64
-  np.testing.assert_array_equal(back.arrays['radius'], 1.2)
-  assert back.pbc.all()
-
-  fixed = np.arange(13) > 0
-  cluster = structures.fcc_cluster()
-  caged = structures.from_arrays(cluster.positions, np.linspace(0.9, 1.1, 13),
-                                 fixed=fixed)
-  ase.io.write(tmp_path / 'cage.extxyz', caged)
-  positions, radii, box = structures.to_arrays(
-      structures.read_structure(tmp_path / 'cage.extxyz'))
-  assert box is None
-  np.testing.assert_allclose(radii, np.linspace(0.9, 1.1, 13), rtol=1e-7)
-  np.testing.assert_allclose(positions, cluster.positions, atol=1e-7)
-  np.testing.assert_array_equal(ase.io.read(tmp_path / 'cage.extxyz')
-                                .arrays['fixed'], fixed)
-
-
-def test_read_structure_defaults_radius(tmp_path):
-  ase.io.write(tmp_path / 'plain.xyz', Atoms('X2', positions=[[0, 0, 0], [2, 0, 0]]))
-  atoms = structures.read_structure(tmp_path / 'plain.xyz')
-  assert atoms.arrays['radius'].dtype == np.float64
-  np.testing.assert_array_equal(atoms.arrays['radius'], [1.0, 1.0])
-
-
-def test_to_and_from_arrays():
-  positions = np.array([[0.0, 0, 0], [1, 2, 3]])
-  atoms = structures.from_arrays(positions, [1.0, 2.0], box=[4, 5, 6],
-                                 fixed=[True, False])
-  got_positions, got_radii, box = structures.to_arrays(atoms)
-  assert got_positions.dtype == got_radii.dtype == np.float64
-  np.testing.assert_array_equal(got_positions, positions)
-  np.testing.assert_array_equal(got_radii, [1.0, 2.0])
-  np.testing.assert_array_equal(box, np.diag([4.0, 5.0, 6.0]))
-  np.testing.assert_array_equal(atoms.arrays['fixed'], [True, False])
-  assert list(atoms.constraints[0].get_indices()) == [0]
-  free = structures.from_arrays(positions, 1.0)
-  assert structures.to_arrays(free)[2] is None and not free.pbc.any()
-  # Atoms built elsewhere, without radii, are unit bubbles.
-  np.testing.assert_array_equal(structures.to_arrays(Atoms('X3'))[1], 1.0)
-
-
-def test_liquid_fraction():
-  assert abs(structures.liquid_fraction([1.0], 10.0)
-             - (1 - 4 / 3 * np.pi / 1000)) < 1e-15
-  tilted = np.array([[2.0, 0, 0], [1, 2, 0], [0, 0, 2]])
-  assert abs(structures.liquid_fraction([0.5], tilted)
-             - (1 - np.pi / 48)) < 1e-15
-  with pytest.raises(FoamInputError, match='periodic box'):
-    structures.liquid_fraction([1.0], None)
-
-
-def test_bad_bubbles_name_the_index():
-  positions = np.zeros((3, 3)) + np.arange(3)[:, None]
-  with pytest.raises(FoamInputError, match='bubble 1 has radius -1'):
-    structures.from_arrays(positions, [1.0, -1.0, 1.0])
-  with pytest.raises(FoamInputError, match='bubble 2 has radius 0'):
-    structures.from_arrays(positions, [1.0, 1.0, 0.0])
-  positions[2, 1] = np.nan
-  with pytest.raises(FoamInputError, match='bubble 2 has a non-finite position'):
-    structures.from_arrays(positions, 1.0)
-  atoms = structures.fcc_cluster()
-  atoms.positions[5, 0] = np.inf
-  with pytest.raises(FoamInputError, match='bubble 5'):
-    structures.to_arrays(atoms)
-  with pytest.raises(FoamInputError, match=r'shape \[n, 3\]'):
-    structures.from_arrays(np.zeros((3, 2)), 1.0)
-  with pytest.raises(FoamInputError, match='bubble 0'):
-    structures.outer_mask(np.zeros((2, 3)), radii=[-1.0, 1.0])
 
 
 def test_bad_parameters():
@@ -299,25 +219,3 @@ def test_bad_parameters():
     structures.random_packing(10, 0.2, polydispersity=-0.1)
   with pytest.raises(FoamInputError, match='too small'):
     structures.liquid_fraction_of_crystal(1.5)
-  with pytest.raises(FoamInputError, match='mixed periodicity'):
-    structures.to_arrays(Atoms('X', cell=[2, 2, 2], pbc=[True, True, False]))
-
-
-def test_bad_files(tmp_path):
-  missing = tmp_path / 'missing.extxyz'
-  with pytest.raises(FoamInputError, match='missing.extxyz not found'):
-    structures.read_structure(missing)
-  garbage = tmp_path / 'garbage.extxyz'
-  garbage.write_text('not a structure\n')
-  with pytest.raises(FoamInputError, match='cannot read .*garbage.extxyz'):
-    structures.read_structure(garbage)
-  empty = tmp_path / 'empty.extxyz'
-  ase.io.write(empty, Atoms())
-  with pytest.raises(FoamInputError, match='no bubble positions'):
-    structures.read_structure(empty)
-  bad = tmp_path / 'bad.extxyz'
-  atoms = structures.bubble_pair()
-  atoms.arrays['radius'][1] = -2.0
-  ase.io.write(bad, atoms)
-  with pytest.raises(FoamInputError, match='bad.extxyz: bubble 1 has radius'):
-    structures.read_structure(bad)
