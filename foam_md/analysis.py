@@ -106,7 +106,9 @@ def analyse(evaluation: Evaluation, positions, radii, space, walls,
   if valid:
     valid, reason, invalid_bubbles = report.validity(radii)
   records = contact_records(report)
-  e_contacts, e_external = float(evaluation.contact_energy), float(evaluation.external_energy)
+  # + 0. turns the -0. of a foam without contacts (-Phi at f = 0) into 0.
+  e_contacts = float(evaluation.contact_energy) + 0.
+  e_external = float(evaluation.external_energy) + 0.
   pressure = liquid_fraction = None
   if space.periodic:
     con, force = report.contacts, report.force

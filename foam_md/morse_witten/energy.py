@@ -214,6 +214,10 @@ def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Wall] 
     max_contacts = max_contacts or ANALYSIS_SLOTS
   else:
     all_i, all_j = contacts_lib.all_pairs(n)
+    if n == 1 and not walls:
+      # a lone bubble has no candidate: one padding pair (j = n, never a
+      # candidate) keeps every contact array non-empty for the gathers
+      all_i, all_j = jnp.zeros(1, jnp.int32), jnp.ones(1, jnp.int32)
     pairs_fn = lambda _: (all_i, all_j)
     max_contacts = max_contacts or max(n - 1 + len(walls), 1)
   bounded = not neighbor  # all pairs: no bubble has more than max_contacts candidates
