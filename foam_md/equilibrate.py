@@ -3,9 +3,12 @@
 :class:`Equilibrator` compiles one chunk program for an
 :class:`~foam_md.interaction.Interaction`: up to ``chunk`` steps of a
 minimiser (:mod:`foam_md.minimize`) in a ``lax.while_loop`` that stops early
-on convergence (largest net force on a free bubble below ``force_tol``) or
-on an overflow. :meth:`Equilibrator.irun` runs chunks from the host and
-yields a :class:`Report` after each, as ASE's ``Dynamics.irun`` does;
+on convergence (largest net force on a free bubble below ``force_tol``), on
+an overflow, or before a step that is not sound (non-finite forces, a
+divergence, leaving the model's range: ``STOP_REASONS``; the chunk keeps the
+last good state). :meth:`Equilibrator.irun` runs chunks from the host and
+yields a :class:`~foam_md.observers.Report` after each, as ASE's
+``Dynamics.irun`` does;
 :meth:`Equilibrator.run` drives it with observers attached at their own
 intervals (a trajectory writer, a progress bar, a stop condition) and returns
 a :class:`Result`. Frames for a trajectory are recorded inside the chunk every
@@ -82,8 +85,7 @@ def compile_in_parallel(lowered: Sequence) -> None:
   """Compile lowered jitted programs (``jax.jit(f).lower(...)``) at once, one
   thread each. XLA compiles outside the GIL, and a jitted call with the same
   arguments then reuses the executable, so a cold run waits for the slowest
-  program instead of the sum of them (measured: 9.4 s serial, 3.3 s in
-  threads for the three Morse-Witten programs of the 13-bubble cell)."""
+  program instead of the sum of them (docs/benchmarks.md, "Cold start")."""
   with ThreadPoolExecutor(max(len(lowered), 1)) as pool:
     list(pool.map(lambda program: program.compile(), lowered))
 
