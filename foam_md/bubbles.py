@@ -153,6 +153,9 @@ def read_structure(path, index=-1):
     atoms = ase.io.read(path, index=index)
   # ase.io raises format-specific types (XYZError, UnknownFileTypeError,
   # ValueError, IndexError, ...); each one means this file is unusable.
+  except IndexError:
+    raise FoamInputError(f'cannot read structure file {path}: frame index {index!r} is out of '
+                         'range') from None
   except Exception as error:
     raise FoamInputError(f'cannot read structure file {path}: {error}') from error
   if isinstance(atoms, list):

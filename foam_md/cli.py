@@ -33,7 +33,10 @@ def _run(args):
   out = Path(args.out) if args.out else Path('runs') / Path(args.config).stem
   log = (lambda line: None) if args.quiet else print
   results = run_config(cfg, out, overwrite=args.force, log=log, config_path=args.config)
-  if not args.quiet:
+  if results['interrupted']:  # the one line of an interruption, as of an error: on stderr
+    print(f'foam-md: {results["stop_reason"]}: stopped after {results["steps"]} steps, wrote '
+          f'{out}/results.json, history.csv', file=sys.stderr)
+  elif not args.quiet:
     t = results['timings']
     print(f'wrote {out}/results.json, history.csv'
           f'{", trajectory.extxyz" if cfg.output.trajectory else ""}'

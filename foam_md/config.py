@@ -27,7 +27,7 @@ import msgspec.toml
 import numpy as np
 from msgspec import Meta
 
-from foam_md import bubbles, precision, structures
+from foam_md import bubbles, structures
 from foam_md.errors import FoamInputError
 from foam_md.external import Gravity, HarmonicCage
 from foam_md.models import Durian, MorseWitten
@@ -51,27 +51,31 @@ FLOAT32_FORCE_TOL_MIN = 1e-6
 # physical size: lengths (coordinates, radii, box sides, moves, cage radii and
 # centres, wall offsets, skin) within LENGTH_MAX R0 in magnitude and radii at
 # least LENGTH_MIN R0; every other number within PARAMETER_MAX in magnitude;
-# the Durian exponent at most ALPHA_MAX (delta^alpha of a deep overlap);
+# (the Durian exponent's bound, 10, is on foam_md.models.Durian.alpha);
 # integers (counts, indices, the seed) at most COUNT_MAX in magnitude, so that
 # a count, and a step counter plus a chunk, fit int32, what jit and jax-md's
 # loops take (a larger count reaches XLA's C++ and aborts the process).
 LENGTH_MAX = 1e6
 LENGTH_MIN = 1e-6
 PARAMETER_MAX = 1e12
-ALPHA_MAX = 10.0
 COUNT_MAX = 10**9
 LENGTH_KEYS = frozenset({'positions', 'box', 'radii', 'separation', 'spacing', 'displace', 'r0',
                          'center', 'offset', 'skin'})
 # Sizes that fit: at most MAX_BUBBLES bubbles, and a run's memory, estimated
 # from the bubble count (BUBBLE_BYTES per bubble: positions, forces, FIRE state,
 # the neighbour list, the Morse-Witten slot table and its Newton blocks, with
-# jit's temporaries) and a periodic cell list (CELL_BYTES per cell), at most
+# jit's temporaries), all pairs (PAIR_BYTES a pair, without a neighbour list)
+# or a periodic cell list (CELL_BYTES a cell, with one), at most
 # MEMORY_MAX bytes; both are rough upper estimates.
 MAX_BUBBLES = 10**7
 BUBBLE_BYTES = {'durian': 4_000, 'morse_witten': 60_000}
 CELL_BYTES = 64
+PAIR_BYTES = 64  # all pairs: [n, n] displacements, distances and masks
 MEMORY_MAX = 256 * 2**30
-ALL_PAIRS_MAX = 64  # the size below which a scene uses all pairs (foam_md.scene)
+# foam_md.scene.ALL_PAIRS_MAX, the size above which a scene uses a neighbour
+# list (not imported: a config is read before the CLI sets JAX's precision,
+# and foam_md.scene builds arrays; tests/test_config.py checks they agree)
+ALL_PAIRS_MAX = 64
 # A compiled chunk holds its history (16 bytes a step) and its recorded frames
 # (FRAME_BYTES a bubble: position, force) in memory: at most CHUNK_MAX steps.
 CHUNK_MAX = 10**6
@@ -166,6 +170,12 @@ class Positions(Structure, tag='positions', kw_only=True):
     super().__post_init__()
     if self.box is not None and len({isinstance(b, tuple) for b in self.box}) > 1:
       raise FoamInputError(f'structure.box: expected 3 lengths or a 3x3 matrix, got {self.box!r}')
+    if self.box is not None and not isinstance(self.box[0], tuple):
+      if min(self.box) <= 0:
+        raise FoamInputError(f'structure.box: sides must be > 0, got {list(self.box)!r}')
+    elif self.box is not None and not abs(np.linalg.det(np.asarray(self.box))) > 0:
+      raise FoamInputError(f'structure.box: the cell {[list(b) for b in self.box]!r} has '
+                           'zero volume (its rows must be independent)')
     self._check_radius_count(len(self.positions))
 
   def bubble_estimate(self):
@@ -285,6 +295,9 @@ class Pair(Structure, tag='pair', kw_only=True):
   def __post_init__(self):
     super().__post_init__()
     self._check_radius_count(2)
+
+  def bubble_estimate(self):
+    return 2, 'structure'
 
   def atoms(self, liquid_fraction=None, base=None):
     return structures.bubble_pair(self.separation, self.radii)
@@ -406,32 +419,12 @@ class Config(Params, kw_only=True):
       if r < LENGTH_MIN:
         raise FoamInputError(f'structure.radii: bubble {n} has radius {r:g}; radii must be '
                              f'>= {LENGTH_MIN:g} R0')
-    if isinstance(self.model, Durian) and self.model.alpha > ALPHA_MAX:
-      raise FoamInputError(f'model.alpha: must be <= {ALPHA_MAX:g}, got {self.model.alpha:g}')
-    if isinstance(self.model, MorseWitten):
-      self._check_reachable()
+    if self.equilibrate.force_tol is not None:
+      self.model.check_force_tol(self.equilibrate.force_tol,
+                                 np.float32 if self.equilibrate.float32 else np.float64)
     n, key = s.bubble_estimate()
     if n is not None:
       check_size(self, n, s.box_sides(), key)
-
-  def _check_reachable(self):
-    """Refuse a Morse-Witten force tolerance its contact solve cannot reach:
-    net forces are resolved only to a few times the solve's residual
-    tolerance (foam_md.precision.MW_FORCE_TOL_FACTOR)."""
-    eq = self.equilibrate
-    if eq.force_tol is None:
-      return
-    dtype = np.float32 if eq.float32 else np.float64
-    tol = precision.solve_tol(dtype) if self.model.tol is None else self.model.tol
-    floor = precision.mw_force_tol_floor(tol)
-    if eq.force_tol < floor:
-      told = 'model.tol' if self.model.tol is not None else (
-          f'model.tol (default in {np.dtype(dtype).name})')
-      raise FoamInputError(
-          f'equilibrate.force_tol: {eq.force_tol:g} is below what a Morse-Witten solve to '
-          f'{told} = {tol:g} resolves; use equilibrate.force_tol >= {floor:g} '
-          f'({precision.MW_FORCE_TOL_FACTOR:g} x model.tol) or a smaller model.tol')
-
 
 def _check_magnitudes(value, where, key):
   """Raise for the first number of ``value`` (plain data of a table, nested
@@ -466,11 +459,18 @@ def check_size(cfg: 'Config', n: int, box_sides, key: str) -> None:
   memory = n * BUBBLE_BYTES[cfg.model.__struct_config__.tag]
   eq = cfg.equilibrate
   listed = eq.neighbor_list is True or (eq.neighbor_list == 'auto' and n > ALL_PAIRS_MAX)
-  if box_sides is not None and listed:
+  if not listed:
+    memory += n * n * PAIR_BYTES
+  elif box_sides is not None:
     s = cfg.structure
     radius = max(s.radii) if isinstance(s.radii, list) else s.radii
     cell = 2 * radius * (1 + getattr(cfg.model, 'margin', 0.)) + eq.skin
-    memory += math.prod(max(1., side / cell) for side in box_sides) * CELL_BYTES
+    cells = math.prod(max(1., side / cell) for side in box_sides)
+    if cells * CELL_BYTES > MEMORY_MAX:
+      raise FoamInputError(f'structure.box: a cell list of {cells:.3g} cells would need about '
+                           f'{cells * CELL_BYTES / 2**30:.3g} GiB; at most '
+                           f'{MEMORY_MAX / 2**30:g} GiB (neighbor_list = false avoids it)')
+    memory += cells * CELL_BYTES
   if memory > MEMORY_MAX:
     raise FoamInputError(f'{key}: a run of {n:.3g} bubbles would need about '
                          f'{memory / 2**30:.3g} GiB; at most {MEMORY_MAX / 2**30:g} GiB')

@@ -13,6 +13,8 @@ The factories follow ``jax_md.energy``: ``durian(...)`` returns
 (``smap.pair_neighbor_list``). Radii are per bubble; the pair parameter
 ``sigma = R_i + R_j`` comes from jax-md's per-particle combinator.
 """
+import contextlib
+import warnings
 from typing import Callable, Sequence
 
 import numpy as np
@@ -21,6 +23,16 @@ from jax_md import dataclasses, partition, smap, space as jmd_space
 
 from foam_md import contacts as contacts_lib
 from foam_md.walls import Wall, wall_arrays, wall_distances
+
+
+@contextlib.contextmanager
+def _float64_sum_requests():
+  """Silence jax-md's request for a float64 sum in ``smap``
+  (``util.high_precision_sum``): without x64, JAX warns at trace time and sums
+  in float32, which is what a float32 run asks for."""
+  with warnings.catch_warnings():
+    warnings.filterwarnings('ignore', 'Explicitly requested dtype float64', UserWarning)
+    yield
 
 
 def durian_pair(dr, sigma, k=0.5, alpha=2.0, **unused_kwargs):
@@ -118,7 +130,8 @@ def durian(displacement: Callable, radii, k: float = 0.5, alpha: float = 2.0,
   wall_energy = _wall_energy(radii, walls, k, alpha)
 
   def energy_fn(R, **kwargs):
-    return pair_energy(R, **kwargs) + wall_energy(R)
+    with _float64_sum_requests():
+      return pair_energy(R, **kwargs) + wall_energy(R)
   return energy_fn
 
 
@@ -158,5 +171,6 @@ def durian_neighbor_list(displacement: Callable, box, radii, k: float = 0.5,
   wall_energy = _wall_energy(radii, walls, k, alpha)
 
   def energy_fn(R, neighbor, **kwargs):
-    return pair_energy(R, neighbor, **kwargs) + wall_energy(R)
+    with _float64_sum_requests():
+      return pair_energy(R, neighbor, **kwargs) + wall_energy(R)
   return neighbor_fn, energy_fn

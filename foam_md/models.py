@@ -8,6 +8,9 @@ the ``[model]`` table of a config, and what ``results.json`` records) with
 - ``default_dt``: the FIRE / overdamped time step that suits its contacts;
 - ``force_threshold``: contacts above it are reported as outside the
   model's accurate range;
+- ``default_force_tol(dtype)`` and ``check_force_tol(force_tol, dtype)``: the
+  convergence threshold a run takes when none is given, and the refusal of
+  one the model cannot reach;
 - ``build(space, radii, walls, neighbors, free) -> ModelParts``.
 
 :class:`Durian` and :class:`MorseWitten` are the two shipped models; a user's
@@ -26,7 +29,8 @@ from msgspec import Meta
 from foam_md import contacts as contacts_lib
 from foam_md import durian as durian_lib
 from foam_md import morse_witten as mw_lib
-from foam_md import physics
+from foam_md import physics, precision
+from foam_md.errors import FoamInputError
 from foam_md.interaction import Interaction, Unbounded, stateless
 from foam_md.neighbors import ListKeeper, NeighborPolicy
 from foam_md.schema import Params
@@ -84,12 +88,20 @@ class Durian(Params, tag='durian', tag_field='name', kw_only=True):
       accurate range.
   """
   k: Annotated[float, Meta(gt=0)] = 0.5
-  alpha: Annotated[float, Meta(gt=1)] = 2.0
+  # at most 10: delta^alpha of a deep overlap overflows beyond
+  alpha: Annotated[float, Meta(gt=1, le=10)] = 2.0
   force_threshold: Annotated[float, Meta(gt=0)] = physics.ACCURATE_FORCE
   default_dt = 0.1
 
   def interaction_range(self, radii) -> float:
     return 2. * float(np.max(radii))
+
+  def default_force_tol(self, dtype) -> float:
+    """The convergence threshold on the largest net force, when none is given."""
+    return precision.force_tol(dtype)
+
+  def check_force_tol(self, force_tol: float, dtype) -> None:
+    """Durian forces are resolved to round-off: every tolerance > 0 is reachable."""
 
   def build(self, space, radii, walls, neighbors: Optional[NeighborPolicy], free) -> ModelParts:
     radii = jnp.asarray(radii, dtype=float)
@@ -155,6 +167,27 @@ class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):
 
   def interaction_range(self, radii) -> float:
     return (2. + self.margin) * float(np.max(radii))
+
+  def _solve_tol(self, dtype) -> float:
+    return precision.solve_tol(dtype) if self.tol is None else self.tol
+
+  def default_force_tol(self, dtype) -> float:
+    """The precision's default, or the smallest net force a solve to ``tol``
+    resolves (:func:`foam_md.precision.mw_force_tol_floor`), the larger."""
+    return max(precision.force_tol(dtype), precision.mw_force_tol_floor(self._solve_tol(dtype)))
+
+  def check_force_tol(self, force_tol: float, dtype) -> None:
+    """Refuse a force tolerance the contact solve cannot reach: net forces
+    are resolved only to a few times its residual tolerance."""
+    tol = self._solve_tol(dtype)
+    floor = precision.mw_force_tol_floor(tol)
+    if force_tol < floor:
+      told = 'model.tol' if self.tol is not None else (
+          f'model.tol (default in {np.dtype(dtype).name})')
+      raise FoamInputError(
+          f'equilibrate.force_tol: {force_tol:g} is below what a Morse-Witten solve to '
+          f'{told} = {tol:g} resolves; use equilibrate.force_tol >= {floor:g} '
+          f'({precision.MW_FORCE_TOL_FACTOR:g} x model.tol) or a smaller model.tol')
 
   def build(self, space, radii, walls, neighbors: Optional[NeighborPolicy], free) -> ModelParts:
     fns = mw_lib.morse_witten_functions(

@@ -7,6 +7,7 @@ jitted function that takes a freshly allocated list compiles again. A
 (``NeighborList.update``, which keeps the structure) and allocates only when
 that overflows; a run, a sweep point and an analysis then share compilations.
 """
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,7 +64,11 @@ class ListKeeper:
       neighbor = self._update(self.last, R)
       if not bool(neighbor.did_buffer_overflow):
         return neighbor
-    self.last = self.neighbor_fn.allocate(R, extra_capacity=extra_capacity)
+    with warnings.catch_warnings():
+      # jax-md's allocation scatters int64 indices into an int32 buffer
+      # (docs/upstream-jax-md-scatter.md has the reproducer); not ours to fix
+      warnings.filterwarnings('ignore', 'scatter inputs have incompatible types', FutureWarning)
+      self.last = self.neighbor_fn.allocate(R, extra_capacity=extra_capacity)
     return self.last
 
   def keep(self, neighbor):

@@ -48,7 +48,8 @@ def plot_run(run_dir, out_dir=None, overwrite=False):
                                ('summary.png', has_history and has_trajectory)) if wanted]
   existing = [str(out / n) for n in names if (out / n).exists()]
   if existing and not overwrite:
-    raise FoamInputError(f'{", ".join(existing)}: file exists; pass overwrite=True to replace')
+    raise FoamInputError(f'{", ".join(existing)}: file exists; use --force '
+                         '(overwrite=True in Python) to replace them')
   history = read_history(run / _HISTORY) if has_history else None
   frames = (read_frame(run / _TRAJECTORY, 0), read_frame(run / _TRAJECTORY, -1)) if has_trajectory else None
   out.mkdir(parents=True, exist_ok=True)

@@ -118,7 +118,7 @@ def _checked_options(out, backend, cross_section, overwrite, kw):
   if backend == 'pyvista' and suffix not in _PYVISTA_FORMATS:
     raise FoamInputError(f'{out}: pyvista writes {", ".join(_PYVISTA_FORMATS)}, not {out.suffix!r}')
   if out.exists() and not overwrite:
-    raise FoamInputError(f'{out}: file exists; pass overwrite=True to replace it')
+    raise FoamInputError(f'{out}: file exists; use --force (overwrite=True in Python) to replace it')
   return {**_OPTIONS, **kw}
 
 

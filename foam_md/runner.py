@@ -28,7 +28,7 @@ from foam_md import outputs, precision
 from foam_md.config import Config, File, Random, check_size
 from foam_md.equilibrate import Result
 from foam_md.observers import Observer
-from foam_md.models import Durian, MorseWitten
+from foam_md.models import Durian
 from foam_md.scene import Scene
 
 # A pre-relaxation only has to bring a random start within the Morse-Witten
@@ -115,17 +115,10 @@ def start_positions(scene: Scene, cfg: Config, log: Callable = print,
 
 
 def _settings(cfg: Config) -> dict:
-  """The minimiser's arguments of ``[equilibrate]``. Without a ``force_tol``,
-  a Morse-Witten run takes the precision's default or the smallest tolerance
-  its contact solve resolves, whichever is larger
-  (:func:`foam_md.precision.mw_force_tol_floor`; float32: 1e-4)."""
+  """The minimiser's arguments of ``[equilibrate]`` (without a ``force_tol``
+  the model's ``default_force_tol``, which the scene applies)."""
   eq = cfg.equilibrate
-  force_tol = eq.force_tol
-  if force_tol is None and isinstance(cfg.model, MorseWitten):
-    dtype = precision.default_dtype()
-    tol = precision.solve_tol(dtype) if cfg.model.tol is None else cfg.model.tol
-    force_tol = max(precision.force_tol(dtype), precision.mw_force_tol_floor(tol))
-  return dict(method=eq.method, force_tol=force_tol, max_steps=eq.max_steps, chunk=eq.chunk,
+  return dict(method=eq.method, force_tol=eq.force_tol, max_steps=eq.max_steps, chunk=eq.chunk,
               dt=eq.dt, step=eq.step)
 
 
@@ -250,7 +243,6 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
                    signal=interrupt.signal and interrupt.signal.name)
     if interrupt.signal is not None:
       results['stop_reason'] = interrupt.reason
-      log(f'{interrupt.reason}: stopped after {results["steps"]} steps')
     t_out = time.perf_counter()
     outputs.write_history(out / 'history.csv', history)
     results.update(method=cfg.equilibrate.method, config=msgspec.to_builtins(cfg),

@@ -39,7 +39,8 @@ def _check_positions(positions, radii):
   """Validated positions ``[n, 3]`` and radii ``[n]``, no two centres coincident."""
   positions, radii = bubbles.check_bubbles(positions, radii)
   # coincident centres have no contact direction
-  pairs = cKDTree(positions).query_pairs(1e-9 * radii.min(), output_type='ndarray')
+  # (relative to the radii up to R0: huge radii must not make distinct centres coincide)
+  pairs = cKDTree(positions).query_pairs(1e-9 * min(radii.min(), 1.), output_type='ndarray')
   if len(pairs):
     i, j = sorted(pairs[0])
     raise FoamInputError(f'bubbles {i} and {j} have the same centre {positions[i].tolist()}')
@@ -151,6 +152,8 @@ class Scene:
     defaults to the model's ``default_dt``."""
     if dt is None and method in ('fire', 'overdamped'):
       dt = self.model.default_dt
+    if force_tol is None:
+      force_tol = self.model.default_force_tol(jnp.asarray(self.radii).dtype)
     key = (method, force_tol, chunk, dt, step, record_every)
     if key not in self._equilibrators:
       self._equilibrators[key] = Equilibrator(

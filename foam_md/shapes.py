@@ -377,7 +377,7 @@ def export_scene(results, path, overwrite=False, **kw):
   if file_type is None:
     raise FoamInputError(f'{path}: unknown export format {path.suffix!r}; use one of {sorted(_EXPORT_TYPES)}')
   if path.exists() and not overwrite:
-    raise FoamInputError(f'{path}: file exists; pass overwrite=True to replace it')
+    raise FoamInputError(f'{path}: file exists; use --force (overwrite=True in Python) to replace it')
   scene = trimesh.Scene()
   for mesh in scene_meshes(results, **kw):
     name = mesh.metadata['name']
