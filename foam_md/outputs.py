@@ -6,8 +6,9 @@ positions, per-atom ``radius``, ``forces`` and ``fixed``; frame info ``step``,
 ``energy`` (as calculator result), ``max_force``; readable by ``ase.io.read(path, index=':')`` and by
 OVITO), ``history.csv`` (``step,max_force,mean_force,energy`` per step, energy
 only where logged) and ``results.json``. Each frame is formatted in memory and
-appended in one write as the run goes, so a run killed at any moment (even by
-SIGKILL) leaves a file of whole frames, every prefix of it readable.
+appended whole as the run goes, so a run killed at any moment (even by
+SIGKILL) leaves a file of whole frames, every prefix of it readable (see
+:class:`TrajectoryWriter` for how).
 ``results.json`` is written atomically. Existing outputs are never replaced
 unless ``overwrite`` is set.
 """
@@ -16,6 +17,10 @@ import io
 import json
 import math
 import os
+import struct
+import subprocess
+import sys
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -44,12 +49,49 @@ def prepare_run_dir(path, overwrite=False) -> Path:
   return path
 
 
+# The process that appends the frames (see TrajectoryWriter): it reads
+# length-prefixed frames from stdin, writes each one it received whole, and
+# answers '.' once it is in the file; at the end of stdin it stops.
+_APPENDER = r"""
+import os, signal, struct, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+source, answer = sys.stdin.buffer, sys.stdout.buffer
+def take(size):
+  data = b''
+  while len(data) < size:
+    more = source.read(size - len(data))
+    if not more:
+      sys.exit(0)
+    data += more
+  return data
+fd = os.open(sys.argv[1], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+while True:
+  frame = memoryview(take(struct.unpack('<Q', take(8))[0]))
+  while frame:
+    frame = frame[os.write(fd, frame):]
+  if sys.argv[2] == '1':
+    os.fsync(fd)
+  answer.write(b'.')
+  answer.flush()
+"""
+
+
+def _stop(child):
+  child.stdin.close()
+  child.wait()
+
+
 class TrajectoryWriter:
-  """Appends frames of a scene to an extended XYZ file, each whole: formatted
-  in memory, then appended with one ``write`` system call (the kernel
-  completes a write before a signal, SIGKILL included, ends the process).
-  Frames reach the operating system at once, not the disk: ``fsync=True``
-  also waits for the disk (a power cut), at the cost of a disk flush a frame.
+  """Appends frames of a scene to an extended XYZ file, each whole.
+
+  A frame is formatted in memory and handed to a small process of its own,
+  which appends it and confirms before :meth:`write` returns. One write
+  system call is not enough: Linux checks for a fatal signal between the
+  pages of a write, so a SIGKILL can cut a frame of more than 4 kB. The
+  appender outlives a killed run and writes only the frames it received
+  whole. Frames reach the operating system, not the disk: ``fsync=True`` also
+  waits for the disk (a power cut), at the cost of a disk flush a frame.
 
   Args:
     path: ``.extxyz`` file (created, or emptied, on the first frame).
@@ -60,6 +102,7 @@ class TrajectoryWriter:
   def __init__(self, path, atoms, fsync: bool = False):
     self.path, self.template, self.fsync = Path(path), atoms, fsync
     self.frames = 0
+    self._appender = None
 
   def write(self, step, positions, forces, energy):
     atoms = self.template.copy()
@@ -73,17 +116,22 @@ class TrajectoryWriter:
     text = io.StringIO()
     ase.io.write(text, atoms, format='extxyz')
     data = text.getvalue().encode()
-    flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if self.frames else os.O_TRUNC)
-    fd = os.open(self.path, flags, 0o666)
-    try:
-      written = os.write(fd, data)
-      while written < len(data):  # a regular file takes it all at once; a full disk may not
-        written += os.write(fd, data[written:])
-      if self.fsync:
-        os.fsync(fd)
-    finally:
-      os.close(fd)
+    if self._appender is None:
+      # its own session: a Ctrl-C meant for the run does not reach it
+      self._appender = subprocess.Popen(
+          [sys.executable, '-c', _APPENDER, str(self.path), '1' if self.fsync else '0'],
+          stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)
+      weakref.finalize(self, _stop, self._appender)
+    self._appender.stdin.write(struct.pack('<Q', len(data)) + data)
+    self._appender.stdin.flush()
+    if self._appender.stdout.read(1) != b'.':
+      raise OSError(f'{self.path}: the trajectory could not be written')
     self.frames += 1
+
+  def close(self) -> None:
+    """Let the appender finish (it also does when the writer is collected)."""
+    if self._appender is not None:
+      _stop(self._appender)
 
   def write_frames(self, frames) -> None:
     """Append :class:`~foam_md.observers.Frame` records (``step``,

@@ -154,6 +154,8 @@ def run_single(cfg: Config, out: Path, scene: Scene, log: Callable = print,
   t = time.perf_counter()
   result = scene.equilibrate(positions, **_settings(cfg), observers=observers,
                              record_every=cfg.output.frame_every if writer else None)
+  if writer is not None:
+    writer.close()
   timings = {'first_run_with_compile': time.perf_counter() - t}
   results = {**scene.describe(), **_point(scene, result)}
   log(summary_line(results, evaluated=cfg.equilibrate.max_steps == 0))
@@ -206,6 +208,8 @@ def run_sweep(cfg: Config, out: Path, scene: Scene, log: Callable = print,
     points.append(point)
     log(summary_line({**scene.describe(), **point}, parameter,
                      evaluated=cfg.equilibrate.max_steps == 0))
+  if writer is not None:
+    writer.close()
   outputs.write_sweep(out / 'sweep.csv', parameter, points)
   results = {**scene.describe(), **points[-1],
              'sweep': [{k: p[k] for k in (parameter, *SWEEP_KEYS)} for p in points],

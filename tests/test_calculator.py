@@ -38,6 +38,28 @@ def test_ase_bfgs_with_fixatoms_matches_the_foam_md_minimiser(mw_calculator):
   assert atoms.get_potential_energy() == pytest.approx(reference.energy, rel=1e-12)
 
 
+@pytest.mark.parametrize('model', [Durian(), MorseWitten()], ids=['durian', 'morse_witten'])
+def test_cage_forces_away_from_symmetric_positions(model):
+  # a pressed pair off the cage's axis and centre: the calculator's forces are
+  # minus the gradient of its energy (central finite differences), and the
+  # cage's part is -2 k (|r - c| - r0) (r - c)/|r - c| on each bubble
+  cage = HarmonicCage(r0=0.6, k=1.5, center=(0.1, -0.2, 0.05))
+  atoms = structures.bubble_pair(2.0)
+  atoms.positions = [[-0.75, 0.12, -0.2], [0.9, -0.35, 0.3]]
+  atoms.calc = FoamCalculator(model, externals=[cage])
+  forces = atoms.get_forces()
+  assert atoms.calc.results['valid']
+  np.testing.assert_allclose(forces, calculate_numerical_forces(atoms, eps=1e-5), atol=1e-8)
+  bare = atoms.copy()
+  bare.calc = FoamCalculator(model)
+  dr = atoms.positions - cage.center
+  r = np.linalg.norm(dr, axis=1, keepdims=True)
+  cage_force = -2 * cage.k * (r - cage.r0) * dr / r
+  np.testing.assert_allclose(forces - bare.get_forces(), cage_force, atol=1e-10)
+  # not a symmetric state: net force along the pair and off it
+  assert np.abs(forces.sum(0)).max() > 0.1 and np.abs(forces).max() > 0.1
+
+
 def test_externals_and_periodic_cells():
   atoms = structures.fcc_crystal(0.2, (2, 2, 2))
   atoms.calc = FoamCalculator(Durian())

@@ -1,8 +1,10 @@
 """Configs and the command line: every config error gives one clear line and a
 non-zero exit, nothing is overwritten without --force, and runs end to end."""
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +78,16 @@ BAD = [
     ('float32 tolerance', PAIR.replace('force_tol = 1e-12', 'force_tol = 1e-12\nfloat32 = true'),
      'equilibrate.force_tol: 1e-12 is below what float32 reaches'),
     ('bad TOML', '[model\nname = 1', 'not valid TOML'),
+    ('position that overflows', PAIR.replace('[1.0, 0.0, 0.0]]', '[1e308, 0.0, 0.0]]'),
+     'structure.positions[1][0]: must be at most 1e+06 R0'),
+    ('size that does not fit', PAIR.replace('kind = "positions"', 'kind = "fcc_crystal"\n'
+                                            'liquid_fraction = 0.2\nrepeat = [1000, 1000, 1000]')
+     .replace('positions = [[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]\n', ''),
+     'structure.repeat: makes about 4e+09 bubbles'),
+    ('step count beyond int32', PAIR + 'max_steps = 9223372036854775807\n',
+     'equilibrate.max_steps: must be at most 1e+09'),
+    ('unreachable Morse-Witten tolerance', PAIR.replace('"durian"', '"morse_witten"'),
+     'equilibrate.force_tol: 1e-12 is below what a Morse-Witten solve'),
 ]
 
 
@@ -165,7 +177,9 @@ def test_original_study_cell_scenes_converge_to_the_centre(tmp_path, capsys, nam
 
 
 def test_render_plot_and_export_commands(tmp_path, capsys):
-  path = _write(tmp_path, PAIR.replace('name = "durian"', 'name = "morse_witten"'))
+  # force_tol 1e-11: a Morse-Witten solve to 1e-12 resolves no finer
+  path = _write(tmp_path, PAIR.replace('name = "durian"', 'name = "morse_witten"')
+                .replace('force_tol = 1e-12', 'force_tol = 1e-11'))
   run = tmp_path / 'run'
   assert _run(['run', str(path), '--out', str(run), '--quiet'], capsys)[0] == 0
   code, out, err = _run(['render', str(run), '--out', str(tmp_path / 'pair.png'),
@@ -226,3 +240,69 @@ def test_batched_r0_sweep_matches_the_sequential_sweep(tmp_path):
     assert a['converged'] and b['converged'] and a['steps'] == b['steps']
     np.testing.assert_array_equal(a['positions'], b['positions'])
     assert abs(b['positions'][1][0] - (r0 + 0.5) / 1.5) < 1e-11
+
+
+# a run that never converges in its budget: overdamped steps of 1e-6
+SLOW = PAIR.replace('force_tol = 1e-12', 'method = "overdamped"\ndt = 1e-6\nmax_steps = 1000000000\n'
+                    'chunk = 200') + '[output]\nframe_every = 200\n'
+
+
+@pytest.mark.parametrize('signum,status', [(signal.SIGINT, 130), (signal.SIGTERM, 143)],
+                         ids=['SIGINT', 'SIGTERM'])
+def test_a_signal_stops_the_run_and_keeps_its_record(tmp_path, signum, status):
+  path = _write(tmp_path, SLOW)
+  out = tmp_path / 'run'
+  exe = Path(sys.executable).parent / 'foam-md'
+  run = subprocess.Popen([str(exe), 'run', str(path), '--out', str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  trajectory, deadline = out / 'trajectory.extxyz', time.monotonic() + 240
+  while not (trajectory.exists() and trajectory.stat().st_size > 0):
+    assert run.poll() is None, run.communicate()
+    assert time.monotonic() < deadline
+    time.sleep(0.02)
+  run.send_signal(signum)
+  stdout, stderr = run.communicate(timeout=240)
+  assert run.returncode == status, stderr
+  assert stderr.startswith(f'foam-md: interrupted by {signum.name}: stopped after')
+  assert len(stderr.strip().splitlines()) == 1, stderr
+  results = json.loads((out / 'results.json').read_text())
+  assert results['interrupted'] is True and results['signal'] == signum.name
+  assert results['stop_reason'] == f'interrupted by {signum.name}'
+  assert not results['converged'] and 0 < results['steps'] < 10**9
+  history = np.genfromtxt(out / 'history.csv', delimiter=',', names=True)
+  assert history['step'][-1] == results['steps']
+  frames = ase.io.read(trajectory, index=':')
+  assert frames[0].info['step'] == 0 and frames[-1].info['step'] == results['steps']
+  np.testing.assert_allclose(frames[-1].positions, results['positions'], atol=1e-12)
+
+
+def test_trajectory_frames_are_written_whole(tmp_path):
+  # the run hands each frame whole to the appender process: a run killed in
+  # the middle of handing one over (here: half a frame, then the pipe closes,
+  # as when the run is gone) leaves only whole frames in the file
+  import struct
+  from foam_md import outputs, structures
+  atoms = structures.fcc_cluster(0.2)
+  writer = outputs.TrajectoryWriter(tmp_path / 't.extxyz', atoms)
+  for step in range(3):
+    writer.write(step, atoms.positions + step, np.zeros((13, 3)), -step)
+  whole = (tmp_path / 't.extxyz').read_bytes()
+  appender = writer._appender
+  appender.stdin.write(struct.pack('<Q', 10_000) + b'13\nProperties=species:S:1' + b' ' * 3000)
+  appender.stdin.close()
+  assert appender.wait(timeout=10) == 0
+  assert (tmp_path / 't.extxyz').read_bytes() == whole
+  assert [f.info['step'] for f in ase.io.read(tmp_path / 't.extxyz', index=':')] == [0, 1, 2]
+  # a second writer on the same path starts the file again
+  outputs.TrajectoryWriter(tmp_path / 't.extxyz', atoms).write(7, atoms.positions,
+                                                                np.zeros((13, 3)), 0.)
+  assert [f.info['step'] for f in ase.io.read(tmp_path / 't.extxyz', index=':')] == [7]
+
+
+def test_summary_prints_no_negative_zero():
+  from foam_md.runner import summary_line
+  line = summary_line({'model': 'morse_witten', 'n_bubbles': 1, 'converged': True, 'steps': 0,
+                       'max_force': -0.0, 'energy': {'total': -0.0, 'contacts': -0.0,
+                                                     'external': -0.0},
+                       'contacts': [], 'valid': True})
+  assert '-0' not in line and 'energy 0 (contacts 0, external 0)' in line

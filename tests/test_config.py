@@ -109,6 +109,69 @@ ERRORS = [
     ('radii count', MINIMAL + 'radii = [1.0, 1.0, 1.0]\n',
      'structure.radii: 3 radii for 2 bubbles'),
     ('bad TOML', '[model\n', 'scene.toml: not valid TOML'),
+    # magnitudes that overflow: lengths within 1e6 R0, other numbers within 1e12
+    ('huge position', MINIMAL.replace('"pair"', '"positions"\npositions = [[0, 0, 0], [1e308, 0, 0]]'),
+     'structure.positions[1][0]: must be at most 1e+06 R0 (a length) in magnitude, got 1e+308'),
+    ('huge separation', MINIMAL + 'separation = 1e308\n',
+     'structure.separation: must be at most 1e+06 R0'),
+    ('huge radius', MINIMAL + 'radii = 1e308\n', 'structure.radii: must be at most 1e+06 R0'),
+    ('tiny radius', MINIMAL + 'radii = 1e-300\n', 'structure.radii: bubble 0 has radius 1e-300'),
+    ('huge box', MINIMAL.replace('"pair"', '"positions"\npositions = [[0, 0, 0]]\n'
+                                 'box = [1e308, 10, 10]'), 'structure.box[0]: must be at most 1e+06'),
+    ('negative box side', MINIMAL.replace('"pair"', '"positions"\npositions = [[0, 0, 0]]\n'
+                                          'box = [-6, 6, 6]'),
+     'structure.box: sides must be > 0, got [-6.0, 6.0, 6.0]'),
+    ('flat cell', MINIMAL.replace('"pair"', '"positions"\npositions = [[0, 0, 0]]\n'
+                                  'box = [[6, 0, 0], [0, 6, 0], [6, 6, 0]]'),
+     'structure.box: the cell [[6.0, 0.0, 0.0], [0.0, 6.0, 0.0], [6.0, 6.0, 0.0]] has zero volume'),
+    ('huge cage k', PAIR + 'k = 1e308\n', 'external[0].k: must be at most 1e+12 in magnitude'),
+    ('huge Bond number', MINIMAL + '[[external]]\nkind = "gravity"\nbond_number = 1e308\n',
+     'external[0].bond_number: must be at most 1e+12'),
+    ('huge exponent', MINIMAL.replace('"durian"', '"durian"\nalpha = 1e6'),
+     'model.alpha: must be <= 10, got 1000000.0'),
+    # counts within int32 with room for a sum (what jit and XLA take)
+    ('huge iteration count', MINIMAL.replace('"durian"', '"morse_witten"\n'
+                                             'max_iterations = 100000000000000000000'),
+     'model.max_iterations: must be at most 1e+09 in magnitude (int32), got 100000000000000000000'),
+    ('huge step count', MINIMAL + '[equilibrate]\nmax_steps = 9223372036854775807\n',
+     'equilibrate.max_steps: must be at most 1e+09'),
+    ('huge chunk', MINIMAL + '[equilibrate]\nchunk = 9223372036854775807\n',
+     'equilibrate.chunk: must be <= 1e+06, got 9223372036854775807'),
+    ('negative seed', MINIMAL.replace('"pair"', '"random"\nn_bubbles = 4\nliquid_fraction = 0.3\n'
+                                      'seed = -1'), 'structure.seed: must be >= 0, got -1'),
+    # sizes that do not fit, refused before anything is allocated
+    ('too many bubbles', MINIMAL.replace('"pair"', '"fcc_cluster"\nn_bubbles = 1000000000000'),
+     'structure.n_bubbles: must be at most 1e+09'),
+    ('too many repeats', MINIMAL.replace('"pair"', '"fcc_crystal"\nliquid_fraction = 0.2\n'
+                                         'repeat = [1000, 1000, 1000]'),
+     'structure.repeat: makes about 4e+09 bubbles; at most 1e+07 bubbles fit in memory'),
+    ('too many shells', MINIMAL.replace('"pair"', '"fcc_cluster"\nshells = 100000'),
+     'structure.shells: makes about 6e+15 bubbles'),
+    ('too much memory', MINIMAL.replace('"durian"', '"morse_witten"').replace(
+        '"pair"', '"random"\nn_bubbles = 9000000\nliquid_fraction = 0.2'),
+     'structure.n_bubbles: a run of 9e+06 bubbles would need about 503 GiB; at most 256 GiB'),
+    ('too many frames a chunk', MINIMAL.replace('"pair"', '"random"\nn_bubbles = 1000000\n'
+                                                'liquid_fraction = 0.2') +
+     '[equilibrate]\nchunk = 1000000\n[output]\nframe_every = 1\n',
+     'output.frame_every: 1000001 frames a chunk of 1e+06 bubbles would need about'),
+    ('huge cell list', MINIMAL.replace('"pair"', '"positions"\npositions = [[0, 0, 0]]\n'
+                                       'box = [1e6, 1e6, 1e6]') +
+     '[equilibrate]\nneighbor_list = true\n',
+     'structure.box: a cell list of 9.39e+16 cells would need about 5.6e+09 GiB'),
+    ('all pairs of many bubbles', MINIMAL.replace('"pair"', '"random"\nn_bubbles = 1000000\n'
+                                                  'liquid_fraction = 0.2') +
+     '[equilibrate]\nneighbor_list = false\n', 'a run of 1e+06 bubbles would need about 5.96e+04 GiB'),
+    # tolerances the Morse-Witten contact solve cannot reach, in both precisions
+    ('unreachable force tolerance', MINIMAL.replace('"durian"', '"morse_witten"') +
+     '[equilibrate]\nforce_tol = 1e-12\n',
+     'equilibrate.force_tol: 1e-12 is below what a Morse-Witten solve to model.tol (default in '
+     'float64) = 1e-12 resolves; use equilibrate.force_tol >= 1e-11 (10 x model.tol)'),
+    ('unreachable force tolerance, float32', MINIMAL.replace('"durian"', '"morse_witten"') +
+     '[equilibrate]\nforce_tol = 1e-5\nfloat32 = true\n',
+     'model.tol (default in float32) = 1e-05 resolves; use equilibrate.force_tol >= 0.0001'),
+    ('unreachable force tolerance, given tol', MINIMAL.replace('"durian"', '"morse_witten"\n'
+                                                               'tol = 1e-8') +
+     '[equilibrate]\nforce_tol = 1e-8\n', 'solve to model.tol = 1e-08 resolves'),
 ]
 
 
@@ -119,6 +182,34 @@ def test_each_error_is_one_line_naming_the_key(tmp_path, text, message):
   with pytest.raises(FoamInputError) as error:
     config.load(path)
   assert message in str(error.value) and '\n' not in str(error.value)
+
+
+def test_a_reachable_tolerance_is_accepted_and_the_default_adapts():
+  mw = MINIMAL.replace('"durian"', '"morse_witten"')
+  config.loads(mw + '[equilibrate]\nforce_tol = 1e-11\n')
+  config.loads(mw.replace('"morse_witten"', '"morse_witten"\ntol = 1e-13') +
+               '[equilibrate]\nforce_tol = 1e-12\n')
+  config.loads(MINIMAL + '[equilibrate]\nforce_tol = 1e-14\n')  # Durian has no solve
+  # without a force_tol, a Morse-Witten run takes the solve's floor where it
+  # is above the precision's default (float32: 10 x 1e-5); Durian the default
+  model = config.loads(mw).model
+  assert model.default_force_tol(np.float32) == pytest.approx(1e-4)
+  assert model.default_force_tol(np.float64) == pytest.approx(1e-10)
+  assert config.loads(MINIMAL).model.default_force_tol(np.float32) == pytest.approx(1e-5)
+
+
+def test_the_size_estimate_knows_when_a_scene_lists_neighbours():
+  from foam_md import scene
+  assert config.ALL_PAIRS_MAX == scene.ALL_PAIRS_MAX
+
+
+def test_a_directory_is_not_a_config_file(tmp_path, capsys):
+  assert cli.main(['run', str(tmp_path)]) == 2
+  assert capsys.readouterr().err.strip() == f'foam-md: error: {tmp_path}: is a directory, not a config file'
+  path = tmp_path / 'scene.toml'
+  path.write_text(MINIMAL.replace('"pair"', f'"file"\npath = "{tmp_path}"'))
+  with pytest.raises(FoamInputError, match='structure.path: .* is a directory, not a structure file'):
+    config.load(path).structure.build()
 
 
 def test_a_binary_file_is_one_line(tmp_path, capsys):

@@ -81,6 +81,9 @@ def test_two_bubble_cage_equilibrium_analytic():
   r_newton = np.asarray(_cage_newton(jnp.asarray(R0_SWEEP)))
   cage = analytic.durian_cage(R0_SWEEP, K_P, K_D)
   r_exact = cage.position
+  # physics.md item 3, written out here: r* = (k_p r0 + k_D)/(k_p + k_D)
+  np.testing.assert_allclose(r_exact, (K_P * R0_SWEEP + K_D) / (K_P + K_D), rtol=0, atol=1e-15)
+  assert (K_P, K_D) == (1., 0.5) and abs(r_exact[R0_SWEEP == 0.7][0] - 0.8) < 1e-15   # 0.7 -> 0.8
   np.testing.assert_allclose(r_newton, r_exact, rtol=0, atol=1e-12)
   # an independent minimiser (Brent, no derivatives) on the same 1D energy
   for r0, r_ref in zip(R0_SWEEP, r_exact):

@@ -2,10 +2,12 @@
 (issue 13, "Reliability": a torn trajectory).
 
 `foam-md run` runs in a child process on a scene that writes a frame every
-step (100 bubbles of a random Durian packing, so a frame is ~100 lines and
-writing dominates the run: a kill at a random moment mostly lands while frames
-are being written, where a frame written line by line would be torn). Every
-run of a test shares one compilation cache, so only the first one compiles.
+step (300 bubbles of a random Durian packing: a frame is ~45 kB, several
+buffers' worth, so a frame written line by line reaches the file in pieces).
+Each kill comes after a seeded random delay, at the next moment the file is
+seen growing: inside a burst of writes, where a torn frame would be made
+(killed at a purely random moment, 4 kills of a writer that tears missed it).
+Every run of a test shares one compilation cache, so only the first compiles.
 """
 import json
 import math
@@ -20,7 +22,7 @@ import ase.io
 import numpy as np
 import pytest
 
-N_BUBBLES = 100
+N_BUBBLES = 300
 SCENE = f"""
 [model]
 name = "durian"
@@ -32,7 +34,7 @@ liquid_fraction = 0.2
 seed = 3
 
 [equilibrate]
-# all pairs: 100 bubbles need no neighbour list (and jax-md's list warns on stderr)
+# all pairs: 300 bubbles need no neighbour list (and jax-md's list warns on stderr)
 neighbor_list = false
 # never reached: the run goes on writing frames until it is killed
 force_tol = 1e-15
@@ -78,6 +80,15 @@ def wait_for_frames(proc, path, timeout=120.0):
   pytest.fail(f'{path} did not grow within {timeout} s')
 
 
+def kill_while_writing(proc, path, delay, sig):
+  """Send ``sig`` ``delay`` seconds on, as soon as ``path`` is seen growing."""
+  time.sleep(delay)
+  size, t0 = path.stat().st_size, time.monotonic()
+  while path.stat().st_size == size and time.monotonic() - t0 < 10 and proc.poll() is None:
+    time.sleep(0.001)
+  proc.send_signal(sig)
+
+
 def check_trajectory(path):
   """Every frame in the file reads back whole; returns the frames."""
   text = path.read_text()
@@ -108,8 +119,7 @@ def test_a_run_killed_at_random_moments_leaves_a_trajectory_that_reads_back_whol
   for kill in range(4):
     proc, out = start(scene, f'killed{kill}')
     wait_for_frames(proc, out / 'trajectory.extxyz')
-    time.sleep(rng.uniform(0.0, 1.5))
-    proc.send_signal(signal.SIGKILL)
+    kill_while_writing(proc, out / 'trajectory.extxyz', rng.uniform(0.0, 1.0), signal.SIGKILL)
     proc.communicate(timeout=30)
     assert proc.returncode == -signal.SIGKILL, f'the run ended by itself ({proc.returncode})'
     check_trajectory(out / 'trajectory.extxyz')
@@ -118,8 +128,8 @@ def test_a_run_killed_at_random_moments_leaves_a_trajectory_that_reads_back_whol
 def test_sigint_ends_a_run_with_one_line_and_writes_results_and_history(scene):
   proc, out = start(scene, 'interrupted')
   wait_for_frames(proc, out / 'trajectory.extxyz')
-  time.sleep(random.Random(7).uniform(0.2, 1.0))
-  proc.send_signal(signal.SIGINT)
+  kill_while_writing(proc, out / 'trajectory.extxyz', random.Random(7).uniform(0.2, 1.0),
+                     signal.SIGINT)
   try:
     _, err = proc.communicate(timeout=60)
   except subprocess.TimeoutExpired:

@@ -306,9 +306,10 @@ def durian_tiny_cluster(draw):
 def durian_periodic_pair(draw):
   # periodic: pressure and liquid fraction must be numbers (two bubbles in a
   # box: a crystal small enough has a cell narrower than the contact range)
+  x, y, z = draw(vector(3.0))
   return {'model': {'name': 'durian'},
           'structure': {'kind': 'positions', 'box': [6.0, 6.0, 6.0],
-                        'positions': [draw(vector(3.0)), draw(vector(3.0))]},
+                        'positions': [[x, y, z], [x + draw(small(1.2, 2.6)), y, z]]},
           'equilibrate': {**draw(equilibrate()), 'neighbor_list': False},
           'output': {'trajectory': draw(st.booleans()), 'frame_every': 50}}
 

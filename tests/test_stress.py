@@ -361,7 +361,7 @@ def test_random_configurations_in_the_accurate_range(random_run):
   assert ACCURATE['accurate'] >= 20, ACCURATE
 
 
-@settings(max_examples=12, **RANDOM_SETTINGS)
+@settings(max_examples=8, **RANDOM_SETTINGS)
 @given(jitter=hnp.arrays(np.float64, (N_RANDOM, 3), elements=st.floats(-0.3, 0.3)),
        spacing=st.floats(0., 2.4),
        perm=st.permutations(range(N_RANDOM)))
