@@ -18,6 +18,7 @@ import typing
 
 import msgspec
 import msgspec.inspect as mi
+import numpy as np
 
 from foam_md.errors import FoamInputError
 
@@ -38,6 +39,15 @@ def _non_finite(value, where):
   return None
 
 
+def _builtin(value):
+  """NumPy numbers and arrays as Python ones (msgspec takes only those)."""
+  if isinstance(value, (np.ndarray, np.generic)):
+    return value.tolist()
+  if isinstance(value, (list, tuple)):
+    return type(value)(_builtin(v) for v in value)
+  return value
+
+
 def check_nonzero(where: str, vector) -> None:
   """Raise if ``vector`` (already checked finite) is the zero vector."""
   if not any(vector):
@@ -53,7 +63,7 @@ class Params(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
   def __post_init__(self):
     for name, hint in _hints(type(self)).items():
-      value, where = getattr(self, name), f'{self.where}.{name}'.lstrip('.')
+      value, where = _builtin(getattr(self, name)), f'{self.where}.{name}'.lstrip('.')
       try:
         msgspec.structs.force_setattr(self, name, msgspec.convert(value, hint))
       except msgspec.ValidationError as error:
