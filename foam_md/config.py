@@ -27,7 +27,7 @@ import msgspec.toml
 import numpy as np
 from msgspec import Meta
 
-from foam_md import bubbles, structures
+from foam_md import bubbles, limits, structures
 from foam_md.errors import FoamInputError
 from foam_md.external import Gravity, HarmonicCage
 from foam_md.models import Durian, MorseWitten
@@ -45,42 +45,6 @@ External = Union[HarmonicCage, Wall, Gravity]
 # float32 resolves net forces to about 1e-5 (foam_md.precision); a tolerance
 # below 1e-6 would never be met and the run would spend its whole budget
 FLOAT32_FORCE_TOL_MIN = 1e-6
-
-# Representable ranges, so that no sum, difference or product a run forms
-# (k r^2, Bo R^3, |R_i - R_j|^2) overflows float64, or float32 for forces of
-# physical size: lengths (coordinates, radii, box sides, moves, cage radii and
-# centres, wall offsets, skin) within LENGTH_MAX R0 in magnitude and radii at
-# least LENGTH_MIN R0; every other number within PARAMETER_MAX in magnitude;
-# (the Durian exponent's bound, 10, is on foam_md.models.Durian.alpha);
-# integers (counts, indices, the seed) at most COUNT_MAX in magnitude, so that
-# a count, and a step counter plus a chunk, fit int32, what jit and jax-md's
-# loops take (a larger count reaches XLA's C++ and aborts the process).
-LENGTH_MAX = 1e6
-LENGTH_MIN = 1e-6
-PARAMETER_MAX = 1e12
-COUNT_MAX = 10**9
-LENGTH_KEYS = frozenset({'positions', 'box', 'radii', 'separation', 'spacing', 'displace', 'r0',
-                         'center', 'offset', 'skin'})
-# Sizes that fit: at most MAX_BUBBLES bubbles, and a run's memory, estimated
-# from the bubble count (BUBBLE_BYTES per bubble: positions, forces, FIRE state,
-# the neighbour list, the Morse-Witten slot table and its Newton blocks, with
-# jit's temporaries), all pairs (PAIR_BYTES a pair, without a neighbour list)
-# or a periodic cell list (CELL_BYTES a cell, with one), at most
-# MEMORY_MAX bytes; both are rough upper estimates.
-MAX_BUBBLES = 10**7
-BUBBLE_BYTES = {'durian': 4_000, 'morse_witten': 60_000}
-CELL_BYTES = 64
-PAIR_BYTES = 64  # all pairs: [n, n] displacements, distances and masks
-MEMORY_MAX = 256 * 2**30
-# foam_md.scene.ALL_PAIRS_MAX, the size above which a scene uses a neighbour
-# list (not imported: a config is read before the CLI sets JAX's precision,
-# and foam_md.scene builds arrays; tests/test_config.py checks they agree)
-ALL_PAIRS_MAX = 64
-# A compiled chunk holds its history (16 bytes a step) and its recorded frames
-# (FRAME_BYTES a bubble: position, force) in memory: at most CHUNK_MAX steps.
-CHUNK_MAX = 10**6
-FRAME_BYTES = 56
-
 
 # -- [structure] ---------------------------------------------------------------
 
@@ -328,7 +292,7 @@ class Equilibrate(Params, kw_only=True):
   method: Literal['fire', 'descent', 'overdamped'] = 'fire'
   force_tol: Optional[Positive] = None
   max_steps: Annotated[int, Meta(ge=0)] = 100_000
-  chunk: Annotated[int, Meta(gt=0, le=CHUNK_MAX)] = 500
+  chunk: Annotated[int, Meta(gt=0, le=limits.CHUNK_MAX)] = 500
   dt: Optional[Positive] = None
   step: Optional[Positive] = None
   neighbor_list: Auto = 'auto'
@@ -413,76 +377,18 @@ class Config(Params, kw_only=True):
       raise FoamInputError('sweep.r0: needs an [[external]] of kind "harmonic_cage"')
     data = msgspec.to_builtins(self)
     for table in ('model', 'structure', 'external', 'equilibrate', 'sweep', 'output'):
-      _check_magnitudes(data[table], table, table)
+      limits.check_magnitudes(data[table], table, table)
     radii = s.radii if isinstance(s.radii, list) else [s.radii]
     for n, r in enumerate(radii):
-      if r < LENGTH_MIN:
+      if r < limits.LENGTH_MIN:
         raise FoamInputError(f'structure.radii: bubble {n} has radius {r:g}; radii must be '
-                             f'>= {LENGTH_MIN:g} R0')
+                             f'>= {limits.LENGTH_MIN:g} R0')
     if self.equilibrate.force_tol is not None:
       self.model.check_force_tol(self.equilibrate.force_tol,
                                  np.float32 if self.equilibrate.float32 else np.float64)
     n, key = s.bubble_estimate()
     if n is not None:
-      check_size(self, n, s.box_sides(), key)
-
-def _check_magnitudes(value, where, key):
-  """Raise for the first number of ``value`` (plain data of a table, nested
-  lists and tables; ``key`` the name it sits under) beyond the representable
-  ranges above."""
-  if isinstance(value, dict):
-    for k, v in value.items():
-      _check_magnitudes(v, f'{where}.{k}', k)
-  elif isinstance(value, (list, tuple)):
-    for n, v in enumerate(value):
-      _check_magnitudes(v, f'{where}[{n}]', key)
-  elif isinstance(value, bool):
-    return
-  elif isinstance(value, int):
-    if abs(value) > COUNT_MAX:
-      raise FoamInputError(f'{where}: must be at most {COUNT_MAX:.0e} in magnitude (int32), '
-                           f'got {value}')
-  elif isinstance(value, float):
-    bound, what = ((LENGTH_MAX, ' R0 (a length)') if key in LENGTH_KEYS else (PARAMETER_MAX, ''))
-    if abs(value) > bound:
-      raise FoamInputError(f'{where}: must be at most {bound:g}{what} in magnitude, '
-                           f'got {value:g}')
-
-
-def check_size(cfg: 'Config', n: int, box_sides, key: str) -> None:
-  """Refuse a scene of ``n`` bubbles (periodic box sides ``box_sides`` in R0,
-  or None) whose run would not fit: above MAX_BUBBLES, or above MEMORY_MAX
-  bytes by the estimate above. ``key`` names what sets the size."""
-  if n > MAX_BUBBLES:
-    raise FoamInputError(f'{key}: makes about {n:.3g} bubbles; at most {MAX_BUBBLES:.0e} '
-                         'bubbles fit in memory')
-  memory = n * BUBBLE_BYTES[cfg.model.__struct_config__.tag]
-  eq = cfg.equilibrate
-  listed = eq.neighbor_list is True or (eq.neighbor_list == 'auto' and n > ALL_PAIRS_MAX)
-  if not listed:
-    memory += n * n * PAIR_BYTES
-  elif box_sides is not None:
-    s = cfg.structure
-    radius = max(s.radii) if isinstance(s.radii, list) else s.radii
-    cell = 2 * radius * (1 + getattr(cfg.model, 'margin', 0.)) + eq.skin
-    cells = math.prod(max(1., side / cell) for side in box_sides)
-    if cells * CELL_BYTES > MEMORY_MAX:
-      raise FoamInputError(f'structure.box: a cell list of {cells:.3g} cells would need about '
-                           f'{cells * CELL_BYTES / 2**30:.3g} GiB; at most '
-                           f'{MEMORY_MAX / 2**30:g} GiB (neighbor_list = false avoids it)')
-    memory += cells * CELL_BYTES
-  if memory > MEMORY_MAX:
-    raise FoamInputError(f'{key}: a run of {n:.3g} bubbles would need about '
-                         f'{memory / 2**30:.3g} GiB; at most {MEMORY_MAX / 2**30:g} GiB')
-  every = cfg.output.frame_every
-  if cfg.output.trajectory and every is not None:
-    frames = (eq.chunk // every + 1) * n * FRAME_BYTES
-    if frames > MEMORY_MAX:
-      raise FoamInputError(f'output.frame_every: {eq.chunk // every + 1} frames a chunk of '
-                           f'{n:.3g} bubbles would need about {frames / 2**30:.3g} GiB; at most '
-                           f'{MEMORY_MAX / 2**30:g} GiB (raise frame_every or lower '
-                           'equilibrate.chunk)')
-
+      limits.check_size(self, n, s.box_sides(), key)
 
 def load(path) -> Config:
   """Read and check a TOML config file."""

@@ -92,6 +92,9 @@ class Durian(Params, tag='durian', tag_field='name', kw_only=True):
   alpha: Annotated[float, Meta(gt=1, le=10)] = 2.0
   force_threshold: Annotated[float, Meta(gt=0)] = physics.ACCURATE_FORCE
   default_dt = 0.1
+  # memory of a run per bubble (foam_md.limits): positions, forces, FIRE
+  # state and neighbour list, with jit's temporaries; a rough upper estimate
+  bytes_per_bubble = 4_000
 
   def interaction_range(self, radii) -> float:
     return 2. * float(np.max(radii))
@@ -164,6 +167,8 @@ class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):
   # 1/2) at forces 0.01-0.6, so dt_max = 4 dt = 0.4 lets FIRE overshoot into
   # states without a Morse-Witten solution
   default_dt = 0.05
+  # as Durian's, plus the slot table and its Newton blocks
+  bytes_per_bubble = 60_000
 
   def interaction_range(self, radii) -> float:
     return (2. + self.margin) * float(np.max(radii))

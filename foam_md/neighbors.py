@@ -15,6 +15,11 @@ import jax
 from jax_md import partition
 
 
+# Above this many bubbles a neighbour list beats all pairs (and keeps the
+# Morse-Witten slot table small): a scene's neighbor_list = 'auto'.
+ALL_PAIRS_MAX = 64
+
+
 @dataclass(frozen=True)
 class NeighborPolicy:
   """How a scene's neighbour lists are made: jax-md ``OrderedSparse`` lists

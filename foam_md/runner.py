@@ -25,7 +25,8 @@ import msgspec
 import numpy as np
 
 from foam_md import outputs, precision
-from foam_md.config import Config, File, Random, check_size
+from foam_md.config import Config, File, Random
+from foam_md.limits import check_size
 from foam_md.equilibrate import Result
 from foam_md.observers import Observer
 from foam_md.models import Durian

@@ -26,13 +26,10 @@ from foam_md.observers import Observer
 from foam_md.errors import FoamInputError
 from foam_md.interaction import combine, energy_function
 from foam_md.models import Durian
-from foam_md.neighbors import ListKeeper, NeighborPolicy
+from foam_md.neighbors import ALL_PAIRS_MAX, ListKeeper, NeighborPolicy
 from foam_md.space import make_space
 from foam_md.walls import Wall, check_inside
 
-# Above this many bubbles a neighbour list beats all pairs (and keeps the
-# Morse-Witten slot table small).
-ALL_PAIRS_MAX = 64
 
 
 def _check_positions(positions, radii):

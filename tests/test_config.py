@@ -198,11 +198,6 @@ def test_a_reachable_tolerance_is_accepted_and_the_default_adapts():
   assert config.loads(MINIMAL).model.default_force_tol(np.float32) == pytest.approx(1e-5)
 
 
-def test_the_size_estimate_knows_when_a_scene_lists_neighbours():
-  from foam_md import scene
-  assert config.ALL_PAIRS_MAX == scene.ALL_PAIRS_MAX
-
-
 def test_a_directory_is_not_a_config_file(tmp_path, capsys):
   assert cli.main(['run', str(tmp_path)]) == 2
   assert capsys.readouterr().err.strip() == f'foam-md: error: {tmp_path}: is a directory, not a config file'
