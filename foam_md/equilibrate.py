@@ -210,7 +210,6 @@ class Equilibrator:
       raise FoamInputError(f'record_every must be > 0, got {record_every}')
     self.interaction, self.neighbor_fn, self.chunk = interaction, neighbor_fn, chunk
     self.force_tol = precision.force_tol(radii.dtype) if force_tol is None else force_tol
-    self.record_every = record_every
     self._lists = ListKeeper(neighbor_fn) if neighbor_fn is not None else None
     self._capacity = None  # the largest the energy state grew to in earlier runs
     use_nbr = neighbor_fn is not None

@@ -121,7 +121,7 @@ class TrajectoryWriter:
       self._appender = subprocess.Popen(
           [sys.executable, '-c', _APPENDER, str(self.path), '1' if self.fsync else '0'],
           stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)
-      weakref.finalize(self, _stop, self._appender)
+      self._finished = weakref.finalize(self, _stop, self._appender)
     self._appender.stdin.write(struct.pack('<Q', len(data)) + data)
     self._appender.stdin.flush()
     if self._appender.stdout.read(1) != b'.':
@@ -131,7 +131,7 @@ class TrajectoryWriter:
   def close(self) -> None:
     """Let the appender finish (it also does when the writer is collected)."""
     if self._appender is not None:
-      _stop(self._appender)
+      self._finished()  # a finalizer runs once: not again when the writer is collected
 
   def write_frames(self, frames) -> None:
     """Append :class:`~foam_md.observers.Frame` records (``step``,

@@ -178,8 +178,8 @@ class Scene:
     eq = self.equilibrator(method, force_tol, chunk, dt, step, record_every)
     R = jnp.asarray(self.positions if positions is None else positions)
     if eq not in self._compiled:
-      # the run's start, its chunk and the evaluation (range checks and the
-      # analysis after the run) compile side by side
+      # the run's chunk (which also makes its start) and the evaluation
+      # (range checks and the analysis after the run) compile side by side
       kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
       compile_in_parallel(eq.lowered(R, **energy_kwargs)
                           + [self._evaluate.lower(R, self.allocate(R), kw)])
