@@ -8,9 +8,15 @@
 - :func:`moduli`: the elastic modulus tensor of a relaxed periodic foam,
   ``C_ijkl`` exactly as ``jax_md.elasticity.athermal_moduli`` defines it (the
   second derivative of the energy density under the box deformation
-  ``I + e``, the non-affine relaxation included through the Hessian), for
-  both models: Durian on its pair energy, Morse-Witten on its energy with
-  exact second derivatives (:func:`foam_md.morse_witten.contact_energy`).
+  ``I + e``, the non-affine relaxation included through the Hessian, tethered
+  as jax-md tethers it). Durian: ``athermal_moduli`` on its pair energy.
+  Morse-Witten: the same definition from the exact sparse Hessian of its
+  energy (:mod:`foam_md.morse_witten.hessian`: the forces' response to the
+  geometry included) over the active forces, the positions and the six
+  strains, factorised once by SciPy's sparse LU for the six strain
+  directions. jax-md's route (CG over Hessian-vector products, each of which
+  solves the forces' response again) gives the same numbers about 60 times
+  slower at 1000 bubbles.
 
 Rattlers carry no force, so they add only zero modes to the Hessian: they are
 taken out of the non-affine relaxation (their positions are held in the
@@ -21,6 +27,7 @@ not couple to the strain; jax-md's tether (1e-10) keeps the solve regular.
 
 Units: moduli in gamma / R0 (energy gamma R0^2 per volume R0^3).
 """
+import functools
 import weakref
 from dataclasses import dataclass
 
@@ -28,8 +35,11 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 from jax_md import elasticity
+from scipy import sparse
+from scipy.sparse import linalg as sparse_linalg
 
 from foam_md.errors import FoamInputError
+from foam_md.morse_witten import hessian as mw_hessian
 
 # a bubble needs d + 1 = 4 force-carrying contacts to be held in 3D
 MIN_CONTACTS = 4
@@ -40,8 +50,21 @@ MIN_CONTACTS = 4
 RELAXED = 1e-5
 # residual (2-norm, relative) of jax-md's CG solve of the non-affine response
 CG_TOL = 1e-10
+# normwise backward error |K x - b| / (|K| |x| + |b|) (max norms) below which
+# the sparse LU solve of the non-affine response counts as converged
+LU_TOL = 1e-10
+# jax-md's tether of the non-affine solve (athermal_moduli's default): keeps
+# the rigid translations of a periodic foam from making the Hessian singular
+TETHER = 1e-10
 # Voigt order xx, yy, zz, yz, xz, xy (no Mandel factors)
 VOIGT = ((0, 0), (1, 1), (2, 2), (1, 2), (0, 2), (0, 1))
+# the strain of each Voigt component (a shear moves both off-diagonal
+# entries, as in jax-md's strain list), and the factor w_a w_b between the
+# energy's second derivative per volume in two of them and C_ab
+STRAIN_BASIS = np.zeros((6, 3, 3))
+for _a, (_i, _j) in enumerate(VOIGT):
+  STRAIN_BASIS[_a, _i, _j] = STRAIN_BASIS[_a, _j, _i] = 1.
+STRAIN_WEIGHT = np.where(np.arange(6) < 3, 1., 2.)
 
 
 def force_contacts(report, min_force: float = 0.):
@@ -96,6 +119,18 @@ def voigt(C) -> np.ndarray:
   return np.array([[C[a + b] for b in VOIGT] for a in VOIGT])
 
 
+def tensor(voigt_matrix) -> np.ndarray:
+  """``C`` ``[3, 3, 3, 3]`` (minor and major symmetries) of a Voigt matrix
+  ``[6, 6]`` (order :data:`VOIGT`): the inverse of :func:`voigt`."""
+  C = np.zeros((3, 3, 3, 3))
+  for a, (i, j) in enumerate(VOIGT):
+    for b, (k, l) in enumerate(VOIGT):
+      for p, q in {(i, j), (j, i)}:
+        for r, t in {(k, l), (l, k)}:
+          C[p, q, r, t] = voigt_matrix[a, b]
+  return C
+
+
 @dataclass(frozen=True)
 class Moduli:
   """Elastic moduli of a relaxed periodic foam (gamma / R0).
@@ -105,7 +140,9 @@ class Moduli:
       Mandel factors), ``jax_md.elasticity.athermal_moduli``'s definition.
     bulk, shear: the orientation-averaged bulk and shear moduli
       (``jax_md.elasticity.extract_isotropic_moduli``).
-    converged: the CG solve of the non-affine response reached its tolerance.
+    converged: the solve of the non-affine response reached its tolerance
+      (Durian: jax-md's CG residual, :data:`CG_TOL`; Morse-Witten: the LU
+      solve's backward error, :data:`LU_TOL`).
     rattlers: indices of the bubbles left out of the non-affine relaxation.
   """
   voigt: np.ndarray
@@ -144,7 +181,8 @@ def moduli(scene, R, neighbor=None, relaxed: float = RELAXED, cg_tol: float = CG
       scene allocates one where it uses lists).
     relaxed: the state must have its largest net force below ``relaxed``
       times the mean contact force (:data:`RELAXED`).
-    cg_tol: tolerance of the non-affine solve (:data:`CG_TOL`).
+    cg_tol: tolerance of jax-md's CG solve of the non-affine response
+      (:data:`CG_TOL`; Durian, whose moduli go through jax-md).
     energy_kwargs: traced parameters of the energy.
   Raises:
     FoamInputError: a free-space scene, walls, fields or fixed bubbles, a
@@ -172,8 +210,11 @@ def moduli(scene, R, neighbor=None, relaxed: float = RELAXED, cg_tol: float = CG
   if members.size == 0:
     # no force-carrying network: the foam is not jammed and has no rigidity
     return Moduli(np.zeros((6, 6)), 0., 0., True, np.flatnonzero(rattler).tolist())
-  C, converged = _tensor(scene, R, neighbor, jnp.asarray(members), jnp.asarray(report.force),
-                         cg_tol, energy_kwargs)
+  if scene.parts.local_hessians is None:
+    C, converged = _athermal_moduli(scene, R, neighbor, jnp.asarray(members), cg_tol,
+                                    energy_kwargs)
+  else:
+    C, converged = _sparse_moduli(scene, R, report, members, energy_kwargs)
   C = np.asarray(C)
   if not np.all(np.isfinite(C)):
     raise FoamInputError('moduli: the non-affine response has no finite solution '
@@ -183,27 +224,58 @@ def moduli(scene, R, neighbor=None, relaxed: float = RELAXED, cg_tol: float = CG
                 np.flatnonzero(rattler).tolist())
 
 
-# per scene, the jitted moduli programs (one per rattler count and tolerance)
+# per scene, the jitted moduli programs (one per rattler count and tolerance,
+# or per slot count)
 _COMPILED = weakref.WeakKeyDictionary()
 
 
-def _tensor(scene, R, neighbor, members, force, cg_tol, kwargs):
+def _athermal_moduli(scene, R, neighbor, members, cg_tol, kwargs):
   """``(C [3, 3, 3, 3], converged)`` by ``athermal_moduli`` over the
-  positions of ``members`` (the others held), on the model's expansion
-  energy at contact forces ``force`` ``[c]`` where it has one."""
+  positions of ``members`` (the others held)."""
   key = (cg_tol, members.shape[0])
   cache = _COMPILED.setdefault(scene, {})
   if key not in cache:
-    expansion = scene.parts.expansion
-
-    def emt(R, members, force, neighbor, kwargs):
+    def emt(R, members, neighbor, kwargs):
       def energy(Rm, **kw):
-        full = R.at[members].set(Rm)
-        if expansion is None:
-          return scene.energy_fn(full, **kw)
-        return expansion(full, force, **kw)
+        return scene.energy_fn(R.at[members].set(Rm), **kw)
       calculate = elasticity.athermal_moduli(energy, cg_tol=cg_tol, check_convergence=True)
       return calculate(R[members], scene.space.side, neighbor=neighbor, **kwargs)
     cache[key] = jax.jit(emt)
   kw = {k: jnp.asarray(v) for k, v in kwargs.items()}
-  return cache[key](R, members, force, neighbor, kw)
+  return cache[key](R, members, neighbor, kw)
+
+
+def _sparse_moduli(scene, R, report, members, kwargs):
+  """``(C [3, 3, 3, 3], converged)`` from the scene's sparse joint Hessian
+  ``[[K, B], [B^T, E]]`` over ``z`` = (active forces, positions of
+  ``members``) and the six strains: ``C_ab = (E - B^T K^-1 B)_ab / (w_a w_b
+  V)``, the Schur complement that eliminates the forces (the exact energy
+  Hessian) and then the positions (the non-affine relaxation)."""
+  con, force = report.contacts, np.asarray(report.force)
+  n, c = scene.n, force.shape[0]
+  # slots rounded up to a multiple of 4: states of one scene share compilations
+  k = -(-max(mw_hessian.most_active(con, force, n), 1) // 4) * 4
+  cache = _COMPILED.setdefault(scene, {})
+  if ('local', k) not in cache:
+    cache['local', k] = jax.jit(functools.partial(scene.parts.local_hessians, k=k))
+  kw = {key: jnp.asarray(v) for key, v in kwargs.items()}
+  blocks, index = cache['local', k](jnp.asarray(R), jax.tree_util.tree_map(jnp.asarray, con),
+                                    jnp.asarray(force), jnp.asarray(STRAIN_BASIS), **kw)
+  H = mw_hessian.joint_hessian(blocks, index, c + 3 * n + 6)
+  active = np.flatnonzero(np.asarray(con.mask) & (np.asarray(con.wall) < 0) & (force > 0))
+  positions = (c + 3 * members[:, None] + np.arange(3)).ravel()
+  z = np.concatenate([active, positions])
+  strain = c + 3 * n + np.arange(6)
+  rows = H[z]
+  K = rows[:, z] + sparse.diags(np.r_[np.zeros(active.size), np.full(positions.size, TETHER)])
+  B = rows[:, strain].toarray()
+  try:
+    X = sparse_linalg.splu(K.tocsc()).solve(B)
+  except RuntimeError:
+    X = np.full_like(B, np.nan)
+  scale = abs(K).max() * np.abs(X).max() + np.abs(B).max()
+  # a crystal whose bubbles are centres of inversion has B = 0 and X = 0
+  backward = np.abs(K @ X - B).max() / scale if scale > 0 else 0.
+  M = H[strain][:, strain].toarray() - B.T @ X
+  C = tensor(M / (np.outer(STRAIN_WEIGHT, STRAIN_WEIGHT) * scene.space.volume))
+  return C, bool(backward <= LU_TOL)

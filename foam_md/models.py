@@ -17,6 +17,7 @@ the ``[model]`` table of a config, and what ``results.json`` records) with
 own model (see ``tests/test_protocol.py``, Hertzian spheres) plugs in the
 same way, and nothing outside a model dispatches on its name.
 """
+import functools
 from dataclasses import dataclass
 from typing import Annotated, Callable, Optional
 
@@ -29,6 +30,7 @@ from msgspec import Meta
 from foam_md import contacts as contacts_lib
 from foam_md import durian as durian_lib
 from foam_md import morse_witten as mw_lib
+from foam_md.morse_witten import hessian as mw_hessian
 from foam_md import physics, precision
 from foam_md.errors import FoamInputError
 from foam_md.interaction import Interaction, Unbounded, stateless
@@ -52,11 +54,14 @@ class ModelParts:
       minimised_neighbor_fn: its neighbour list.
     range_limited: states can leave the model's range of validity (a run
       then checks the report's validity after each chunk).
-    expansion: None, or ``expansion(R, force, neighbor=None, **kwargs)``:
-      at a state whose report has the contact forces ``force`` ``[c]``, the
-      contact energy's value and first and second derivatives, without the
-      work they need not repeat (Morse-Witten: the contact solve); what
-      :func:`foam_md.mechanics.moduli` differentiates.
+    local_hessians: None (the moduli go through jax-md's Hessian-vector
+      products of ``energy``), or ``local_hessians(R, contacts, force,
+      basis, k=..., **kwargs) -> (blocks, index)``: at a state whose report
+      has ``contacts`` and ``force``, the dense Hessians of the local terms
+      of the energy's saddle function over the forces, positions and the
+      strains ``basis`` (Morse-Witten:
+      :func:`foam_md.morse_witten.hessian.local_hessians`), which
+      :func:`foam_md.mechanics.moduli` adds up and factorises.
   """
   neighbor_fn: Optional[object]
   energy: Interaction
@@ -64,7 +69,7 @@ class ModelParts:
   minimised: Interaction
   minimised_neighbor_fn: Optional[object]
   range_limited: bool = False
-  expansion: Optional[Callable] = None
+  local_hessians: Optional[Callable] = None
 
 
 def value_and_grad_report(energy_fn: Callable, report_fn: Callable) -> Callable:
@@ -211,4 +216,6 @@ class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):
     # a fixed bubble's contacts shape its free neighbours through G: the
     # minimiser keeps every contact
     return ModelParts(neighbor_fn, energy, fns.evaluate, fns.interaction, neighbor_fn,
-                      range_limited=True, expansion=fns.expansion_energy_fn)
+                      range_limited=True,
+                      local_hessians=functools.partial(mw_hessian.local_hessians,
+                                                       space.displacement, jnp.asarray(radii)))

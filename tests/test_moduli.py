@@ -20,6 +20,7 @@ from jax_md import space as jmd_space
 
 from foam_md import bubbles, mechanics, morse_witten, structures
 from foam_md.errors import FoamInputError
+from foam_md.morse_witten import hessian as mw_hessian
 from foam_md.models import Durian, MorseWitten
 from foam_md.scene import Scene
 from foam_md.walls import Wall
@@ -55,6 +56,7 @@ class Hessians:
   energy, shared by the tests."""
 
   def __init__(self, displacement, R, radii):
+    self.displacement, self.radii = displacement, jnp.asarray(radii)
     self.fns = morse_witten.morse_witten_functions(displacement, radii)
     self.R = jnp.asarray(R)
     energy = self.fns.energy_fn
@@ -104,9 +106,9 @@ def test_reverse_over_reverse_and_jax_hessian():
 
 def test_forces_are_the_envelope_ones_and_the_hessian_is_not(system):
   """The exact energy's forces are those of the envelope theorem (the
-  analysis's ``-Phi(stop_gradient(f*))``), and the expansion energy (no
-  solve) has the same Hessian at the solved state. Holding the forces
-  instead misses their response to the geometry, a large softening."""
+  analysis's ``-Phi(stop_gradient(f*))``). Holding the forces in the
+  second derivative instead misses their response to the geometry, a large
+  softening."""
   R, fns = system.R, system.fns
   _, envelope_grad, solution = system.evaluate(R)
   assert solution.valid
@@ -114,13 +116,35 @@ def test_forces_are_the_envelope_ones_and_the_hessian_is_not(system):
                              atol=1e-14 * np.abs(envelope_grad).max())
   v = jnp.asarray(np.random.default_rng(1).normal(size=R.shape))
   exact = np.asarray(system.hvp(R, v))
-  expansion = jax.jit(lambda R, v, f: jax.jvp(
-      jax.grad(lambda R: fns.expansion_energy_fn(R, f)), (R,), (v,))[1])
-  np.testing.assert_allclose(expansion(R, v, solution.force), exact,
-                             atol=1e-10 * np.abs(exact).max())
   # the analysis's gradient differentiated: the forces held at f*
   held = jax.jit(lambda R, v: jax.jvp(lambda R: fns.evaluate(R)[1], (R,), (v,))[1])
   assert np.abs(exact - np.asarray(held(R, v))).max() > 0.1 * np.abs(exact).max()
+
+
+def test_sparse_joint_hessian_eliminated_is_the_exact_hessian(system):
+  """The moduli's route (``morse_witten.hessian``: local Hessians of -Phi
+  over forces, positions and strains, summed into one sparse matrix) with
+  its active forces eliminated (a dense Schur complement here) is the
+  Hessian of the implicit derivative of the solve, ``jax.jvp`` of
+  ``jax.grad`` of the energy."""
+  R, n = system.R, system.R.shape[0]
+  _, _, solution = system.evaluate(R)
+  con, force = solution.contacts, solution.force
+  k = mw_hessian.most_active(con, force, n)
+  local = jax.jit(functools.partial(mw_hessian.local_hessians, system.displacement, k=k))
+  blocks, index = local(system.radii, R, con, force, jnp.asarray(mechanics.STRAIN_BASIS))
+  c = force.shape[0]
+  H = mw_hessian.joint_hessian(blocks, index, c + 3 * n + 6).toarray()
+  active = np.flatnonzero(np.asarray(con.mask) & (np.asarray(force) > 0))
+  positions = c + np.arange(3 * n)
+  A = H[np.ix_(active, active)]
+  coupling = H[np.ix_(active, positions)]
+  hessian = H[np.ix_(positions, positions)] - coupling.T @ np.linalg.solve(A, coupling)
+  for seed in (1, 2):
+    v = jnp.asarray(np.random.default_rng(seed).normal(size=R.shape))
+    exact = np.asarray(system.hvp(R, v)).ravel()
+    np.testing.assert_allclose(hessian @ np.asarray(v).ravel(), exact,
+                               atol=1e-10 * np.abs(exact).max())
 
 
 # -- rattlers and the contact number ----------------------------------------
@@ -311,3 +335,34 @@ def test_moduli_refuse_what_they_cannot_compute():
     with pytest.raises(FoamInputError, match=words) as error:
       mechanics.moduli(bad_scene, bad_R)
     assert '\n' not in str(error.value)
+
+
+@functools.cache
+def _random_morse_witten_foam():
+  R, radii, box = _random_foam()
+  scene = Scene(R, radii, box, MorseWitten())
+  result = scene.equilibrate(force_tol=1e-10)
+  assert result.converged and scene.analyse(result.position).valid
+  return scene, np.asarray(result.position)
+
+
+def test_morse_witten_moduli_are_jax_mds_on_the_exact_energy():
+  """The sparse LU route of ``mechanics.moduli`` against jax-md's own:
+  ``athermal_moduli`` (CG over Hessian-vector products of the energy, each
+  through the solve's implicit derivative) on the same members, the
+  rattlers held."""
+  from jax_md import elasticity
+  scene, R = _random_morse_witten_foam()
+  m = mechanics.moduli(scene, R)
+  assert m.converged
+  members = np.setdiff1d(np.arange(scene.n), m.rattlers)
+  full = jnp.asarray(R)
+
+  def energy(Rm, **kw):
+    return scene.energy_fn(full.at[members].set(Rm), **kw)
+  C, converged = jax.jit(lambda Rm: elasticity.athermal_moduli(
+      energy, cg_tol=1e-12, check_convergence=True)(Rm, scene.space.side))(full[members])
+  assert converged
+  reference = mechanics.voigt(C)
+  np.testing.assert_allclose(m.voigt, reference, atol=1e-8 * np.abs(reference).max())
+  assert m.shear > 0 and m.bulk > 0

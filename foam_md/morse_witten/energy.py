@@ -14,11 +14,6 @@ source (all pairs or a jax-md neighbour list),
   implicitly at its active set;
 - ``evaluate(R, neighbor=None, **kwargs) -> (energy, dE/dR, Solution)``
   from one solve (the analysis);
-- ``expansion_energy_fn(R, force, neighbor=None, **kwargs)``: at a solved
-  state whose forces are ``force`` ``[c]``, the same value and exact first
-  and second derivatives as ``energy_fn``, without the solve (second-order
-  expansions about that state, the moduli, compile and run without it; it is
-  not the energy elsewhere);
 - ``interaction``: the same energy as an :class:`~foam_md.interaction.Interaction`
   whose :class:`MorseWittenState` carries the last contact forces and slot
   table, for minimisers: each step's solve starts from the last step's
@@ -159,7 +154,6 @@ class MorseWittenFunctions(NamedTuple):
   solve_fn: Callable
   evaluate: Callable
   interaction: Interaction
-  expansion_energy_fn: Callable
 
 
 def _start(problem, f_init, reuse=None):
@@ -258,9 +252,6 @@ def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Bounda
     problem, res = solved(R, neighbor, f_init, **kwargs)
     return contact_energy(problem, lax.stop_gradient(res.force))
 
-  def expansion_energy_fn(R, force, neighbor=None, **kwargs):
-    return contact_energy(posed(R, neighbor, **kwargs), lax.stop_gradient(force))
-
   def evaluate(R, neighbor=None, **kwargs):
     """``(energy, dE/dR [n, 3], Solution)`` from one solve and one
     geometry (the analysis's evaluation)."""
@@ -272,7 +263,7 @@ def morse_witten_functions(displacement: Callable, radii, walls: Sequence[Bounda
 
   interaction = _warm_interaction(geometry, solve_problem, radii, margin, max_contacts,
                                  bounded, tol, step_tol)
-  return MorseWittenFunctions(energy_fn, solve_fn, evaluate, interaction, expansion_energy_fn)
+  return MorseWittenFunctions(energy_fn, solve_fn, evaluate, interaction)
 
 
 def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, bounded, tol,
