@@ -269,6 +269,9 @@ def run_pressure(cfg: Config, out: Path, scene: Scene, log: Callable = print,
     _frame(writer, scene, state)
     writer.close()
   results = columnar.annotate({**scene.describe(), **_result_keys(state.result), **outcome.to_json()})
+  if cfg.output.structure_order:
+    results['structure_order'] = order.structure_order(state.positions, state.box,
+                                                       results['contacts'])
   log(summary_line(results) + f'; pressure {outcome.reached:.10g} (target {outcome.target:.10g}) '
       f'at liquid fraction {results["liquid_fraction"]:.10g} after {outcome.relaxations} '
       'relaxations of the box')
@@ -300,6 +303,9 @@ def run_path(cfg: Config, out: Path, scene: Scene, body: deform.Deformable,
              **deform.contact_changes(before, state)}
     point['path_stress'] = None if point['stress'] is None else deform.path_stress(
         point['stress'], cfg.deform.mode, amplitude, cfg.deform.plane, cfg.deform.axis)
+    if cfg.output.structure_order:
+      point['structure_order'] = order.structure_order(state.positions, state.box,
+                                                       point['contacts'])
     points.append(point)
     if writer is not None:
       _frame(writer, scene, state)

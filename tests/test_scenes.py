@@ -345,3 +345,6 @@ def test_mw_fcc_pressure_reaches_the_fcc_crystal(shipped):
   off[np.arange(3, 6), np.arange(3, 6)] = False
   np.testing.assert_allclose(C[off], 0., atol=tol)
   assert results['moduli']['bulk'] == pytest.approx((C11 + 2 * C12) / 3, rel=1e-6)
+  assert results['moduli']['converged']
+  # the state at the pressure is still the fcc crystal, bubble by bubble
+  assert results['structure_order']['counts']['fcc'] == 32
