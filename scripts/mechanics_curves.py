@@ -189,10 +189,14 @@ def plot(out, docs):
         fits['G'] = (dG, G)
       if np.all(Z > 6):
         fits['Z - 6'] = (dphi, Z - 6)
-      fits = {key: power_law(*xy) for key, xy in fits.items()} if len(sel) >= 3 else {}
-      # a power law needs a few points (a short run has one or two)
-      for key, (expo, pre) in fits.items():
-        rows.append((name, key, expo, pre, len(sel)))
+      # over every jammed state, and over those near jamming (dphi below
+      # LINEAR_RANGE), where the asymptotic laws hold; a power law needs a few
+      # points (a short run has one or two)
+      for span, limit in (('all', np.inf), (f'dphi < {LINEAR_RANGE}', LINEAR_RANGE)):
+        for key, (x, y) in fits.items():
+          near = x < limit
+          if near.sum() >= 3:
+            rows.append((name, key, span, *power_law(x[near], y[near]), int(near.sum())))
     for ax, label, ohern in zip(axes, ('osmotic pressure p (gamma/R0)', 'shear modulus G (gamma/R0)',
                                        'Z - 6'), (1., 0.5, 0.5)):
       # the guide passes through the first series' geometric centre
@@ -205,10 +209,10 @@ def plot(out, docs):
     fig.suptitle(f'random polydisperse foams (polydispersity 0.1), phi_c = {phi_c:.4f}')
     fig.tight_layout()
     fig.savefig(docs / 'mechanics_jamming.png', dpi=120)
-    print('| model | quantity | fitted exponent | prefactor | states | O\'Hern 2003 |')
-    print('|---|---|---|---|---|---|')
-    for name, key, expo, pre, count in rows:
-      print(f'| {name} | {key} | {expo:.3f} | {pre:.3g} | {count} | '
+    print('| model | quantity | states fitted | fitted exponent | prefactor | states | O\'Hern 2003 |')
+    print('|---|---|---|---|---|---|---|')
+    for name, key, span, expo, pre, count in rows:
+      print(f'| {name} | {key} | {span} | {expo:.3f} | {pre:.3g} | {count} | '
             f'{ {"p": 1.0, "G": 0.5, "Z - 6": 0.5}[key] } |')
   fcc = [r for r in recs if r['kind'] == 'fcc' and 'moduli' in r]
   if fcc:
