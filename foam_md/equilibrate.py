@@ -17,14 +17,24 @@ length.
 
 Overflow, one policy for single and batched runs: when the neighbour list's
 buffer or the energy state's capacity (the Morse-Witten slot table) runs out
-during a chunk, the chunk is redone from its start with a re-allocated list
+during a chunk, the chunk (with the host's rebuild: its part since the last
+rebuild) is redone from its start with a re-allocated list
 and a state grown by :func:`~foam_md.interaction.next_capacity`; an overflow is
 never silent. A new run starts with at least the capacity the last run grew
 to, and with the last list updated to its positions (no recompilation).
 
+Neighbour lists: with a :class:`~foam_md.neighbors.HostRebuild` (periodic
+orthorhombic boxes) the chunk does not rebuild its list: a program call stops
+after the step that made the list stale, the host rebuilds it (SciPy's
+``cKDTree``, several times cheaper than jax-md's cell-list search) and the
+next call goes on with the rest of the chunk's steps, so reports, frames and
+history rows come at the same steps as with jax-md's rebuild inside the
+chunk (the other spaces). A rebuilt list that overflows is re-allocated
+before any step uses it.
+
 Devices: a chunk is one XLA program with no host callback or transfer inside
 (``tests/test_sharding.py`` reads it), so it runs unchanged on a GPU; the
-host reads its outputs once per chunk. :meth:`Equilibrator.run_batch` shards
+host reads its outputs once per chunk (and at each host rebuild). :meth:`Equilibrator.run_batch` shards
 its batch across the devices of the process (``jax.sharding``).
 """
 from concurrent.futures import ThreadPoolExecutor
@@ -65,8 +75,9 @@ class Result:
   and ``energy`` at the end; ``neighbor`` the final neighbour list (or None);
   ``reallocations`` of the neighbour list or of the energy state;
   ``stop_reason`` why a run stopped before converging or using its budget;
-  ``rebuilds`` of the neighbour list inside the chunks (its cell-list
-  searches, when a bubble moved more than half the skin)."""
+  ``rebuilds`` of the neighbour list during the run (its searches, when a
+  bubble moved more than half the skin: inside the chunks, or on the host
+  between them)."""
   position: jnp.ndarray
   converged: bool
   steps: int
@@ -119,13 +130,17 @@ STOP_REASONS = {
 DIVERGENCE_FACTOR = 1e6
 
 
-def _chunk_program(step_fn, free, radii, chunk, force_tol, record_every, use_nbr):
+def _chunk_program(step_fn, free, radii, chunk, force_tol, record_every, use_nbr,
+                   stale_fn=None):
   """``run_chunk(state, nbr, budget, start, reference, kwargs) -> (state, nbr,
   k, max force, mean force, hist [chunk, 2], frames, stop code, rebuilds)``: up to
   ``budget`` steps from ``state`` (a fresh state first evaluates its force:
   the run's start, not a step). ``reference``: the start's largest force
   (the divergence test's scale). A step that gives non-finite forces,
-  diverges, or leaves the model's range (from inside it) is not taken."""
+  diverges, or leaves the model's range (from inside it) is not taken.
+  With ``stale_fn(R, nbr) -> bool`` the list is not rebuilt inside: the
+  program stops after the step that made it stale, ``rebuilds`` then 1 (the
+  host's rebuild is due); without, ``rebuilds`` counts jax-md's."""
   n = radii.shape[0]
   slots = 0 if record_every is None else chunk // record_every + 1
 
@@ -147,18 +162,23 @@ def _chunk_program(step_fn, free, radii, chunk, force_tol, record_every, use_nbr
 
   def run_chunk(state, nbr, budget, start, reference, kwargs):
     def cond(carry):
-      state, nbr, k, maxf, _, _, code, _ = carry
+      state, nbr, k, maxf, _, _, code, rebuilds = carry
       going = (k < budget) & (maxf > force_tol) & ~overflow(state, nbr)
+      if stale_fn is not None:
+        going = going & (rebuilds == 0)
       return (state.fresh | going) & (code == 0)
 
     def body(carry):
       state, nbr, k, maxf_old, hist, frames, _, rebuilds = carry
       started = state.fresh
       new = step_fn(state, neighbor=nbr, **kwargs)
-      new_nbr = nbr.update(new.position) if use_nbr else nbr
-      # jax-md moves the reference positions only when it rebuilds the list
-      rebuilt = (jnp.any(new_nbr.reference_position != nbr.reference_position) if use_nbr
-                 else False)
+      if stale_fn is not None:
+        new_nbr, rebuilt = nbr, stale_fn(new.position, nbr)
+      else:
+        new_nbr = nbr.update(new.position) if use_nbr else nbr
+        # jax-md moves the reference positions only when it rebuilds the list
+        rebuilt = (jnp.any(new_nbr.reference_position != nbr.reference_position) if use_nbr
+                   else False)
       maxf, meanf = stats(new.force)
       code = stop_code(started, state, new, maxf, jnp.where(started, maxf, reference))
       take = code == 0
@@ -203,6 +223,9 @@ class Equilibrator:
     dt: FIRE initial step / overdamped time step; step: descent step factor.
     record_every: record a frame every this many steps (None: none inside
       a chunk; every report still carries the chunk's last state).
+    neighbor_rebuild: a :class:`~foam_md.neighbors.HostRebuild` for
+      ``neighbor_fn``'s lists: the host rebuilds them between program calls
+      (None: jax-md rebuilds them inside the chunk).
 
   Keyword arguments of :meth:`run` beyond its own are traced energy
   parameters (e.g. a cage's ``r0``): changing their values does not
@@ -212,7 +235,7 @@ class Equilibrator:
   def __init__(self, interaction: Interaction, shift_fn: Callable, radii, free=None,
                method: str = 'fire', force_tol: Optional[float] = None, chunk: int = 500,
                neighbor_fn=None, dt: Optional[float] = None, step: Optional[float] = None,
-               record_every: Optional[int] = None):
+               record_every: Optional[int] = None, neighbor_rebuild=None):
     radii = jnp.asarray(radii)
     n = radii.shape[0]
     free = jnp.ones(n, bool) if free is None else jnp.asarray(free, bool)
@@ -223,30 +246,50 @@ class Equilibrator:
     self.interaction, self.neighbor_fn, self.chunk = interaction, neighbor_fn, chunk
     self.force_tol = precision.force_tol(radii.dtype) if force_tol is None else force_tol
     self._lists = ListKeeper(neighbor_fn) if neighbor_fn is not None else None
+    self._host = neighbor_rebuild if neighbor_fn is not None else None
     self._capacity = None  # the largest the energy state grew to in earlier runs
     use_nbr = neighbor_fn is not None
     fresh, step_fn = stepper(minimizer_method(method, shift_fn, radii, dt, step),
                              force_function(interaction, free))
     self._fresh = fresh
     run_chunk = _chunk_program(step_fn, free, radii, chunk, self.force_tol, record_every,
-                               use_nbr)
+                               use_nbr, self._host.stale if self._host is not None else None)
     self._run_chunk = jax.jit(run_chunk)
     # a parameter sweep as one batch: every point advances in the same chunk
+    # (all pairs only, so the host rebuild never applies to it)
     self._run_chunk_batch = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, 0, 0, 0, 0)))
 
   # -- host side ------------------------------------------------------------
 
   def _neighbor(self, R, neighbor):
     """The list for a run from ``R``: the one handed in (updated; it may be
-    stale or too small) or the last one updated, re-allocated on overflow."""
+    stale or too small) or the last one updated, re-allocated on overflow;
+    with the host's rebuild, rebuilt at ``R``."""
     if self.neighbor_fn is None:
       return None, 0
+    if self._host is not None:
+      # always rebuilt at the start: the run then depends on R alone, not on
+      # where the last run left the list (its reference, its pair order)
+      if neighbor is None:
+        neighbor = self._lists.last if self._lists.last is not None else self._lists.at(R)
+      return self._rebuilt(neighbor, R)
     if neighbor is not None:
       neighbor = neighbor.update(R)
       if not bool(neighbor.did_buffer_overflow):
         return neighbor, 0
       return self._lists.at(R, fresh=True), 1
     return self._lists.at(R), 0
+
+  def _rebuilt(self, neighbor, R):
+    """``(list, reallocations)``: ``neighbor`` rebuilt on the host at ``R``
+    ``[n, 3]``, or a new allocation (1) when its pairs overflow it."""
+    rebuilt = self._host.rebuild(neighbor, R)
+    if rebuilt is not None:
+      return rebuilt, 0
+    rebuilt = self._host.rebuild(self._lists.at(R, fresh=True), R)
+    if rebuilt is None:  # jax-md allocates room for more than its own pairs, the same ones
+      raise RuntimeError('a neighbour list allocated at these positions cannot hold their pairs')
+    return rebuilt, 1
 
   def lowered(self, R, neighbor=None, **energy_kwargs) -> list:
     """The program a run from ``R`` compiles (its chunk, which also makes
@@ -315,12 +358,36 @@ class Equilibrator:
     kw = {k: jnp.asarray(v) for k, v in energy_kwargs.items()}
     neighbor, reallocations = self._neighbor(R, neighbor)
     state = self._fresh(R, self._energy_state(R, neighbor, self._capacity))
-    retries, reference = 0, 0.
+    reference = 0.
     while state.fresh or (run.steps < max_steps and not run.max_force <= self.force_tol
                           and run.reason is None):
       # a fresh state's chunk of 0 steps evaluates the start
       budget = 0 if state.fresh else min(self.chunk, max_steps - run.steps)
-      out = self._run_chunk(state, neighbor, budget, run.steps, reference, kw)
+      new_state, neighbor, k, maxf, meanf, hist, frames, code, rebuilds, grown = self._chunk(
+          state, neighbor, budget, run.steps, reference, kw)
+      reallocations += grown
+      run.rebuilds += rebuilds
+      start_failed = bool(new_state.fresh)  # the start itself gave non-finite forces
+      state = new_state.set(fresh=jnp.zeros((), bool)) if start_failed else new_state
+      self._capacity = state.energy_state.capacity
+      if self._lists is not None:
+        self._lists.keep(neighbor)
+      report = self._chunk_report(run, state, neighbor, k, np.inf if start_failed else maxf,
+                                  meanf, hist, frames, reallocations, code)
+      if report.steps == 0:
+        reference = report.max_force
+      yield report
+
+  def _chunk(self, state, neighbor, budget, start, reference, kw):
+    """Up to ``budget`` steps from ``state`` after step ``start``: program
+    calls, each redone from its start on an overflow (with a re-allocated
+    list or a grown energy state), and with a host rebuild of the list
+    after a call that made it stale. Returns ``(state, neighbor, k, max
+    force, mean force, hist [k, 2], frames, stop code, rebuilds,
+    reallocations)``."""
+    k, hists, frames, rebuilds, reallocations, retries = 0, [], [], 0, 0, 0
+    while True:
+      out = self._run_chunk(state, neighbor, budget - k, start + k, reference, kw)
       new_state, new_nbr = out[0], out[1]
       nbr_over = neighbor is not None and bool(new_nbr.did_buffer_overflow)
       if nbr_over or bool(new_state.energy_state.overflow):
@@ -330,20 +397,22 @@ class Equilibrator:
         state = state.set(energy_state=estate)
         reallocations += 1
         continue
-      retries, neighbor = 0, new_nbr
-      run.rebuilds += int(out[8])
-      start_failed = bool(new_state.fresh)  # the start itself gave non-finite forces
-      state = new_state.set(fresh=jnp.zeros((), bool)) if start_failed else new_state
-      self._capacity = state.energy_state.capacity
-      if self._lists is not None:
-        self._lists.keep(neighbor)
-      report = self._chunk_report(run, state, neighbor, int(out[2]),
-                                  np.inf if start_failed else out[3], float(out[4]),
-                                  np.asarray(out[5]), [np.asarray(x) for x in out[6]],
-                                  reallocations, int(out[7]))
-      if report.steps == 0:
-        reference = report.max_force
-      yield report
+      retries, state, neighbor = 0, new_state, new_nbr
+      taken, code, rebuilt = int(out[2]), int(out[7]), int(out[8])
+      k += taken
+      hists.append(np.asarray(out[5])[:taken])
+      # the recorded frames fill the first slots: only those leave the device
+      recorded = int(np.sum(np.asarray(out[6][0]) >= 0))
+      frames.append([np.asarray(x[:recorded]) for x in out[6]])
+      rebuilds += rebuilt
+      if self._host is None or not rebuilt:
+        break
+      neighbor, grown = self._rebuilt(neighbor, state.position)
+      reallocations += grown
+      if k >= budget or code or not float(out[3]) > self.force_tol:
+        break
+    return (state, neighbor, k, out[3], float(out[4]), np.concatenate(hists),
+            [np.concatenate(f) for f in zip(*frames)], code, rebuilds, reallocations)
 
   def run(self, R, max_steps: int = 100_000, neighbor=None, observers: Sequence = (),
           progress: Optional[bool] = None, **energy_kwargs) -> Result:

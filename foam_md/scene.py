@@ -111,6 +111,10 @@ class Scene:
               if self.uses_neighbor_list else None)
     self.parts = self.model.build(self.space, radii, self.walls, policy, self.free)
     self.neighbor_fn = self.parts.neighbor_fn
+    # runs rebuild their lists on the host where the policy can; a minimiser's
+    # list that leaves pairs out (Durian's fixed pairs) keeps jax-md's rebuild
+    self._neighbor_rebuild = (policy.host_rebuild(self.space) if policy is not None
+                              and self.parts.minimised_neighbor_fn is self.neighbor_fn else None)
     self.fields = combine(*[e.build(self.space, radii) for e in fields]) if fields else None
     terms = (self.parts.energy,) + ((self.fields,) if fields else ())
     self.interaction = combine(*terms)
@@ -158,7 +162,8 @@ class Scene:
     if key not in self._equilibrators:
       self._equilibrators[key] = Equilibrator(
           self._minimised, self.space.shift, jnp.asarray(self.radii), self.free, method,
-          force_tol, chunk, self.parts.minimised_neighbor_fn, dt, step, record_every)
+          force_tol, chunk, self.parts.minimised_neighbor_fn, dt, step, record_every,
+          self._neighbor_rebuild)
     return self._equilibrators[key]
 
   def _left_range(self, R, neighbor, energy_kwargs):

@@ -13,7 +13,13 @@ its own FIRE. Each phase reports its steps, the neighbour-list rebuilds inside
 its chunks, the compile time (its first call, which evaluates the start) and
 the run time; a row also gives the structure build, the wall time of the
 whole process, its peak RSS (``resource.getrusage``) and the cost of one
-neighbour-list rebuild per bubble (jax-md's cell-list search, timed alone).
+neighbour-list rebuild per bubble (jax-md's cell-list search and the host's
+cKDTree rebuild that runs use in periodic boxes, each timed alone).
+
+``--compare-rebuild REPEATS`` runs each row's phases also with jax-md's
+rebuild inside the chunks (as before the host rebuild), the two variants
+alternated ``REPEATS`` times on the same packing in the row's process, and
+prints a table of both (steps, rebuilds, best and median CPU seconds).
 The float32 rows (``--float32``) relax to the float32 tolerance of the model
 and give their energy's relative difference from the float64 row.
 
@@ -62,28 +68,63 @@ def _set_capacity_multiplier(value):
   NeighborPolicy.for_space = classmethod(patched)
 
 
-def _rebuild_cost(scene, R, repeat=3):
-  """``(wall, CPU)`` seconds of one neighbour-list rebuild (``update`` after
-  a bubble moved by the skin), best of ``repeat``; None with all pairs."""
+def _best(fn, repeat):
+  """``(wall, CPU)`` seconds of ``fn()``, best of ``repeat`` after a first call."""
   import jax
-  if scene.neighbor_fn is None:
-    return None, None
-  nbr = scene.allocate(R)
-  moved = jax.numpy.asarray(R).at[0, 0].add(scene.skin)
-  update = jax.jit(lambda R, nbr: nbr.update(R))
-  jax.block_until_ready(update(moved, nbr))
+  jax.block_until_ready(fn())
   best = cpu = float('inf')
   for _ in range(repeat):
     t, c = time.perf_counter(), time.process_time()
-    jax.block_until_ready(update(moved, nbr))
+    jax.block_until_ready(fn())
     best, cpu = min(best, time.perf_counter() - t), min(cpu, time.process_time() - c)
   return best, cpu
 
 
+def _rebuild_cost(scene, R, repeat=3):
+  """``(wall, CPU)`` seconds of one jax-md neighbour-list rebuild (``update``
+  after a bubble moved by the skin) and ``(wall, CPU)`` of the host's
+  (:class:`foam_md.neighbors.HostRebuild`; None where runs keep jax-md's),
+  best of ``repeat``; all None with all pairs."""
+  import jax
+  if scene.neighbor_fn is None:
+    return (None, None), (None, None)
+  nbr = scene.allocate(R)
+  moved = jax.numpy.asarray(R).at[0, 0].add(scene.skin)
+  update = jax.jit(lambda R, nbr: nbr.update(R))
+  host = scene._neighbor_rebuild
+  return (_best(lambda: update(moved, nbr).idx, repeat),
+          (None, None) if host is None else _best(lambda: host.rebuild(nbr, moved).idx, repeat))
+
+
+def _phases(scene, positions, cfg, spec, dtype, host_rebuild=True) -> tuple:
+  """``(end positions, {phase: measures})``: the row's phases (a Morse-Witten
+  pre-relaxation, then the main run) from ``positions``;
+  ``host_rebuild=False``: with jax-md's rebuild in the chunks."""
+  import numpy as np
+  from foam_md import runner
+  from foam_md.models import Durian
+  from foam_md.scene import Scene
+  if not host_rebuild:
+    scene._neighbor_rebuild = None  # before its first equilibrator: a private switch
+  phases = {}
+  if scene.parts.range_limited:
+    # the pre-relaxation of runner.start_positions, phase by phase
+    durian = Scene(scene.positions, scene.radii, scene.space.box, Durian(), scene.externals,
+                   ~scene.free, scene.uses_neighbor_list, scene.skin)
+    if not host_rebuild:
+      durian._neighbor_rebuild = None
+    positions, phases['prerelax'] = _relax(
+        durian, positions, runner.PRERELAX_FORCE_TOL[np.dtype(dtype)],
+        min(cfg.equilibrate.max_steps, runner.PRERELAX_MAX_STEPS))
+  positions, phases['main'] = _relax(scene, positions, spec['force_tol'],
+                                     cfg.equilibrate.max_steps, spec.get('dt'))
+  return positions, phases
+
+
 def one(spec: dict) -> dict:
   """Measure one row (in this process): ``spec`` has n, model, float32,
-  skin, max_steps, dt (None: the model's) and capacity_multiplier (None:
-  foam_md's)."""
+  skin, max_steps, dt (None: the model's), capacity_multiplier (None:
+  foam_md's) and compare_rebuild (None, or the repeats of both rebuilds)."""
   t_process = time.perf_counter()
   import jax
   jax.config.update('jax_enable_x64', not spec['float32'])
@@ -92,7 +133,6 @@ def one(spec: dict) -> dict:
   if spec.get('capacity_multiplier'):
     _set_capacity_multiplier(spec['capacity_multiplier'])
   from foam_md.models import Durian, MorseWitten
-  from foam_md.scene import Scene
   model = {'durian': Durian, 'morse_witten': MorseWitten}[spec['model']]()
   dtype = np.float32 if spec['float32'] else np.float64
   force_tol = model.default_force_tol(dtype) if spec['float32'] else FORCE_TOL
@@ -106,19 +146,25 @@ def one(spec: dict) -> dict:
   t = time.perf_counter()
   scene = runner.build_scene(cfg)
   row = dict(spec, device=jax.devices()[0].platform, structure_s=time.perf_counter() - t,
-             neighbor_list=scene.uses_neighbor_list, force_tol=force_tol)
-  positions = scene.positions
-  if scene.parts.range_limited:
-    # the pre-relaxation of runner.start_positions, phase by phase
-    durian = Scene(scene.positions, scene.radii, scene.space.box, Durian(), scene.externals,
-                   ~scene.free, scene.uses_neighbor_list, scene.skin)
-    positions, row['prerelax'] = _relax(
-        durian, positions, runner.PRERELAX_FORCE_TOL[np.dtype(dtype)],
-        min(cfg.equilibrate.max_steps, runner.PRERELAX_MAX_STEPS))
-  positions, row['main'] = _relax(scene, positions, force_tol, cfg.equilibrate.max_steps,
-                                  spec.get('dt'))
-  for key, seconds in zip(('rebuild_us_per_bubble', 'rebuild_cpu_us_per_bubble'),
-                          _rebuild_cost(scene, positions)):
+             neighbor_list=scene.uses_neighbor_list, force_tol=force_tol,
+             host_rebuild=scene._neighbor_rebuild is not None)
+  spec = dict(spec, force_tol=force_tol)
+  positions, phases = _phases(scene, scene.positions, cfg, spec, dtype)
+  row.update(phases)
+  if spec.get('compare_rebuild'):
+    # both variants alternated on the same packing: the host's (above, first)
+    # and jax-md's rebuild inside the chunks, each on a scene of its own
+    jaxmd = runner.build_scene(cfg)
+    runs = {'host': [phases], 'jax-md': []}
+    for repeat in range(spec['compare_rebuild']):
+      runs['jax-md'].append(_phases(jaxmd, jaxmd.positions, cfg, spec, dtype, False)[1])
+      if repeat + 1 < spec['compare_rebuild']:
+        runs['host'].append(_phases(scene, scene.positions, cfg, spec, dtype)[1])
+    row['compare_rebuild_runs'] = runs
+  jaxmd_cost, host_cost = _rebuild_cost(scene, positions)
+  for key, seconds in zip(('rebuild_us_per_bubble', 'rebuild_cpu_us_per_bubble',
+                           'host_rebuild_us_per_bubble', 'host_rebuild_cpu_us_per_bubble'),
+                          jaxmd_cost + host_cost):
     row[key] = None if seconds is None else 1e6 * seconds / spec['n']
   if spec.get('save'):
     np.save(spec['save'], positions)
@@ -189,6 +235,31 @@ def table(rows) -> str:
   return '\n'.join(lines)
 
 
+def compare_table(rows) -> str:
+  """The rows run with ``--compare-rebuild`` as a Markdown table: each
+  variant's steps / rebuilds (pre-relaxation + main), its best and median
+  CPU seconds over the repeats (compiles left out), its best wall seconds."""
+  import numpy as np
+  lines = ['| N | model | dtype | rebuild | repeats | prerelax steps / rebuilds | '
+           'steps / rebuilds | run CPU best / median (s) | run wall best (s) | '
+           'rebuild CPU (us/bubble) |', '|---|---|---|---|---|---|---|---|---|---|']
+  for r in rows:
+    for variant, runs in r.get('compare_rebuild_runs', {}).items():
+      cpu = [_run_cpu(run) for run in runs]
+      wall = [sum(run[p]['run_s'] for p in run) for run in runs]
+      pre = {f'{run["prerelax"]["steps"]} / {run["prerelax"]["rebuilds"]}'
+             for run in runs if 'prerelax' in run}
+      main = {f'{run["main"]["steps"]} / {run["main"]["rebuilds"]}' for run in runs}
+      cost = r['host_rebuild_cpu_us_per_bubble' if variant == 'host' else
+               'rebuild_cpu_us_per_bubble']
+      lines.append(
+          f'| {r["n"]} | {r["model"]} | {"float32" if r["float32"] else "float64"} | '
+          f'{variant} | {len(runs)} | {", ".join(sorted(pre)) or "-"} | '
+          f'{", ".join(sorted(main))} | {min(cpu):.1f} / {np.median(cpu):.1f} | '
+          f'{min(wall):.1f} | {"-" if cost is None else f"{cost:.1f}"} |')
+  return '\n'.join(lines)
+
+
 def _child(flag, spec, env, timeout) -> dict:
   """What this script prints with ``flag`` and ``spec`` in a process of its own."""
   try:
@@ -214,6 +285,9 @@ def main(argv=None):
   p.add_argument('--dt', type=float, help="FIRE's initial step of the main run (default the model's)")
   p.add_argument('--capacity-multiplier', type=float,
                  help="jax-md's cell and neighbour list capacity_multiplier (default foam_md's)")
+  p.add_argument('--compare-rebuild', type=int, metavar='REPEATS',
+                 help="also run with jax-md's neighbour-list rebuild inside the chunks, the "
+                      'two variants alternated REPEATS times in one process')
   p.add_argument('--timeout', type=float, default=3600, help='seconds per row')
   p.add_argument('--json', help='also write the rows here')
   p.add_argument('--one', help=argparse.SUPPRESS)  # a row's spec, in its own process
@@ -235,6 +309,7 @@ def main(argv=None):
       for float32 in (False, True) if args.float32 else (False,):
         spec = dict(n=n, model=model, float32=float32, skin=args.skin, max_steps=args.max_steps,
                     dt=args.dt, capacity_multiplier=args.capacity_multiplier,
+                    compare_rebuild=args.compare_rebuild,
                     save=str(Path(tempfile.gettempdir()) / f'bench_eq_{os.getpid()}.npy')
                     if float32 else None)
         row = _child('--one', spec, env, args.timeout)
@@ -249,6 +324,9 @@ def main(argv=None):
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
   print(table(rows))
+  if args.compare_rebuild:
+    print()
+    print(compare_table(rows))
   if args.json:
     with open(args.json, 'w') as handle:
       json.dump(rows, handle, indent=1)
