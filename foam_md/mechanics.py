@@ -21,9 +21,9 @@
 Rattlers carry no force, so they add only zero modes to the Hessian: they are
 taken out of the non-affine relaxation (their positions are held in the
 reference frame, i.e. they follow the strain affinely) rather than tethered,
-so the CG solve sees no spurious soft modes and a rattler's contacts of zero
+so the non-affine solve sees no spurious soft modes and a rattler's contacts of zero
 force contribute nothing. The remaining zero modes (rigid translations) do
-not couple to the strain; jax-md's tether (1e-10) keeps the solve regular.
+not couple to the strain; jax-md's tether (:data:`TETHER`) keeps the solve regular.
 
 Units: moduli in gamma / R0 (energy gamma R0^2 per volume R0^3).
 """
@@ -50,9 +50,11 @@ MIN_CONTACTS = 4
 RELAXED = 1e-5
 # residual (2-norm, relative) of jax-md's CG solve of the non-affine response
 CG_TOL = 1e-10
-# normwise backward error |K x - b| / (|K| |x| + |b|) (max norms) below which
-# the sparse LU solve of the non-affine response counts as converged
-LU_TOL = 1e-10
+# the sparse LU solve of the non-affine response counts as converged when one
+# step of iterative refinement changes the moduli by less than this relative
+# to their largest entry (a nearly singular Hessian fails it; the LU's
+# backward error is small even then)
+LU_TOL = 1e-8
 # jax-md's tether of the non-affine solve (athermal_moduli's default): keeps
 # the rigid translations of a periodic foam from making the Hessian singular
 TETHER = 1e-10
@@ -141,8 +143,9 @@ class Moduli:
     bulk, shear: the orientation-averaged bulk and shear moduli
       (``jax_md.elasticity.extract_isotropic_moduli``).
     converged: the solve of the non-affine response reached its tolerance
-      (Durian: jax-md's CG residual, :data:`CG_TOL`; Morse-Witten: the LU
-      solve's backward error, :data:`LU_TOL`).
+      (Durian: jax-md's CG residual, :data:`CG_TOL`; Morse-Witten: a step
+      of iterative refinement of the LU solve changes the moduli by less
+      than :data:`LU_TOL`).
     rattlers: indices of the bubbles left out of the non-affine relaxation.
   """
   voigt: np.ndarray
@@ -238,7 +241,8 @@ def _athermal_moduli(scene, R, neighbor, members, cg_tol, kwargs):
     def emt(R, members, neighbor, kwargs):
       def energy(Rm, **kw):
         return scene.energy_fn(R.at[members].set(Rm), **kw)
-      calculate = elasticity.athermal_moduli(energy, cg_tol=cg_tol, check_convergence=True)
+      calculate = elasticity.athermal_moduli(energy, tether_strength=TETHER, cg_tol=cg_tol,
+                                             check_convergence=True)
       return calculate(R[members], scene.space.side, neighbor=neighbor, **kwargs)
     cache[key] = jax.jit(emt)
   kw = {k: jnp.asarray(v) for k, v in kwargs.items()}
@@ -270,12 +274,13 @@ def _sparse_moduli(scene, R, report, members, kwargs):
   K = rows[:, z] + sparse.diags(np.r_[np.zeros(active.size), np.full(positions.size, TETHER)])
   B = rows[:, strain].toarray()
   try:
-    X = sparse_linalg.splu(K.tocsc()).solve(B)
-  except RuntimeError:
-    X = np.full_like(B, np.nan)
-  scale = abs(K).max() * np.abs(X).max() + np.abs(B).max()
-  # a crystal whose bubbles are centres of inversion has B = 0 and X = 0
-  backward = np.abs(K @ X - B).max() / scale if scale > 0 else 0.
+    lu = sparse_linalg.splu(K.tocsc())
+  except RuntimeError:  # exactly singular
+    return np.full((3, 3, 3, 3), np.nan), False
+  X = lu.solve(B)
   M = H[strain][:, strain].toarray() - B.T @ X
+  # judged on the moduli, not on X: the translations (tethered) make X
+  # uncertain along directions that add nothing to them
+  change = np.abs(B.T @ lu.solve(B - K @ X)).max()
   C = tensor(M / (np.outer(STRAIN_WEIGHT, STRAIN_WEIGHT) * scene.space.volume))
-  return C, bool(backward <= LU_TOL)
+  return C, bool(change <= LU_TOL * np.abs(M).max())

@@ -9,8 +9,8 @@ that overflows; a run, a sweep point and an analysis then share compilations.
 
 A :class:`HostRebuild` rebuilds such a list on the host with SciPy's
 ``cKDTree`` (periodic orthorhombic boxes): the same pairs as jax-md's
-cell-list search, several times cheaper (docs/benchmarks.md, "Time to
-equilibrium"), between the compiled chunks of a run.
+cell-list search, several times cheaper (docs/benchmarks.md, "The
+neighbour-list rebuild on the host"), between the compiled chunks of a run.
 """
 import warnings
 from dataclasses import dataclass, field
@@ -67,8 +67,7 @@ class NeighborPolicy:
     rebuild (they are small or rare, and cKDTree's periodic box is
     orthorhombic only), and so do accelerators, where jax-md's search runs
     in parallel on the device and the host's would add a transfer each way
-    every ~20 steps (not measured: no GPU in the session that measured the
-    CPU)."""
+    every ~20 steps."""
     if self.kwargs['disable_cell_list'] or jax.default_backend() != 'cpu':
       return None
     return HostRebuild(space.displacement, self.box, self.kwargs['dr_threshold'])
@@ -109,7 +108,8 @@ class HostRebuild:
     by cell; a fixed order lets Morse-Witten's warm start match contacts by
     index).
     Distances are the ones jax-md compares (its periodic displacement, in
-    the dtype of ``R``), so a pair at the cutoff falls on the same side."""
+    the dtype of ``R``), so a pair at the cutoff falls on the same side up
+    to rounding (such a pair lies beyond the interaction range anyway)."""
     R = np.asarray(R)
     side = self.side.astype(R.dtype)
     wrapped = np.mod(R, side)

@@ -303,9 +303,6 @@ def run_path(cfg: Config, out: Path, scene: Scene, body: deform.Deformable,
              **deform.contact_changes(before, state)}
     point['path_stress'] = None if point['stress'] is None else deform.path_stress(
         point['stress'], cfg.deform.mode, amplitude, cfg.deform.plane, cfg.deform.axis)
-    if cfg.output.structure_order:
-      point['structure_order'] = order.structure_order(state.positions, state.box,
-                                                       point['contacts'])
     points.append(point)
     if writer is not None:
       _frame(writer, scene, state)
@@ -316,6 +313,10 @@ def run_path(cfg: Config, out: Path, scene: Scene, body: deform.Deformable,
   if writer is not None:
     writer.close()
   deform.write_path(out / 'sweep.csv', points)
+  if cfg.output.structure_order:
+    # results.json holds the last state's (the sweep's rows do not carry it)
+    points[-1]['structure_order'] = order.structure_order(state.positions, state.box,
+                                                          points[-1]['contacts'])
   results = {**scene.describe(), **points[-1],
              'sweep': [{k: p[k] for k in PATH_KEYS} for p in points],
              'converged': all(p['converged'] for p in points),

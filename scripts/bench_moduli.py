@@ -51,10 +51,14 @@ def main():
   print(f'{args.n} bubbles, liquid fraction {args.liquid_fraction}, polydispersity '
         f'{args.polydispersity}, seed {args.seed}', flush=True)
   pre = Scene(R, radii, box, Durian())
-  start, t_pre = timed(lambda: pre.equilibrate(
-      force_tol=PRERELAX_FORCE_TOL[np.dtype(precision.default_dtype())],
-      max_steps=PRERELAX_MAX_STEPS))
-  print(f'Durian pre-relaxation: {start.steps} steps, {t_pre:.1f} s (with compilation)',
+  pre_times = []
+  for _ in range(args.repeat):
+    start, t = timed(lambda: pre.equilibrate(
+        force_tol=PRERELAX_FORCE_TOL[np.dtype(precision.default_dtype())],
+        max_steps=PRERELAX_MAX_STEPS))
+    pre_times.append(t)
+  t_pre = min(pre_times)
+  print(f'Durian pre-relaxation: {start.steps} steps, {pre_times} s (the first with compilation)',
         flush=True)
   rows = []
   for name in args.models.split(','):
@@ -71,20 +75,24 @@ def main():
       m, t = timed(functools.partial(mechanics.moduli, scene, result.position, result.neighbor))
       mod.append(t)
     analysis = scene.analyse(result.position, result.neighbor)
-    rows.append((name, result.steps, relax, mod))
+    # a Morse-Witten run's relaxation includes its Durian pre-relaxation
+    whole = min(relax) + (0. if name == 'durian' else t_pre)
+    rows.append((name, result.steps, relax, mod, whole))
     print(f'{name}: {result.steps} steps (converged {result.converged}, valid {analysis.valid}, '
           f'max force {result.max_force:.1e}, Z {analysis.contact_number:.3f}); '
           f'B {m.bulk:.4g} G {m.shear:.4g}, CG converged {m.converged}, '
           f'{len(m.rattlers)} rattlers; relax {relax} s, moduli {mod} s', flush=True)
   print()
   print('| model | relaxation steps | relax 1st (s) | relax best (s) | moduli 1st (s) '
-        '| moduli best (s) | ratio 1st | ratio best |')
-  print('|---|---|---|---|---|---|---|---|')
-  for name, steps, relax, mod in rows:
+        '| moduli best (s) | ratio 1st | ratio best | ratio to the whole relaxation, best |')
+  print('|---|---|---|---|---|---|---|---|---|')
+  for name, steps, relax, mod, whole in rows:
     print(f'| {name} | {steps} | {relax[0]:.1f} | {min(relax):.1f} | {mod[0]:.1f} '
-          f'| {min(mod):.1f} | {mod[0] / relax[0]:.2f} | {min(mod) / min(relax):.2f} |')
+          f'| {min(mod):.1f} | {mod[0] / relax[0]:.2f} | {min(mod) / min(relax):.2f} '
+          f'| {min(mod) / whole:.2f} |')
   print(f'(1st: with compilation; best: compiled; ratio = moduli / relaxation; the Morse-Witten '
-        f'relaxation starts from the Durian pre-relaxation, {t_pre:.1f} s more)')
+        f'relaxation starts from the Durian pre-relaxation, {t_pre:.1f} s more (best), which the '
+        f'last column adds)')
 
 
 if __name__ == '__main__':

@@ -111,6 +111,9 @@ def test_the_run_is_jax_mds_run(packing_scenes):
     runs.append(scene.equilibrate(max_steps=400, chunk=60, record_every=7,
                                   observers=[lambda report, into=recorded: into.extend(report.frames)]))
     frames.append(recorded)
+  # the two runs did rebuild their lists on different sides
+  assert host.equilibrator(chunk=60, record_every=7)._host is not None
+  assert jaxmd.equilibrator(chunk=60, record_every=7)._host is None
   a, b = runs
   assert a.steps == b.steps == 400 and a.rebuilds == b.rebuilds > 10
   assert a.reallocations == b.reallocations == 0

@@ -291,6 +291,7 @@ def test_durian_random_shear_path_stress_is_the_energy_slope(shipped):
   # against path stresses of 3e-5 .. 3e-3.
   results, out = shipped('durian_random_shear')
   converged_and_valid(results)
+  assert sum(results['structure_order']['counts'].values()) == len(results['radii'])
   scene = build_scene(config.load(CONFIGS / 'durian_random_shear.toml'))
   points = results['sweep']
   np.testing.assert_allclose([p['strain'] for p in points], np.arange(21) * 0.01, atol=1e-15)

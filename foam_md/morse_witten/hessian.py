@@ -23,10 +23,14 @@ from typing import Callable
 import numpy as np
 import jax
 import jax.numpy as jnp
+from jax import lax
 from scipy import sparse
 
 from foam_md import physics
 from foam_md.morse_witten.slots import build_slots
+
+# bubbles (or contacts) whose local Hessians are computed at once
+BATCH = 128
 
 
 def _unit(dR, valid):
@@ -84,7 +88,10 @@ def local_hessians(displacement: Callable, radii, R, con, force, basis, k: int, 
   i_bubble = jnp.concatenate([jnp.where(valid, slot, -1), position_index,
                               jnp.where(valid[..., None], position_index[partner], -1).reshape(n, 3 * k),
                               jnp.broadcast_to(strain_index, (n, s))], 1)
-  h_bubble = jax.vmap(jax.hessian(bubble_term))(x_bubble, valid)
+  # in batches: a bubble's Hessian holds [4k + 9, k, k] intermediates, so all
+  # n at once would need memory growing as n k^3 (GBs at 1000 bubbles)
+  h_bubble = lax.map(lambda a: jax.hessian(bubble_term)(*a), (x_bubble, valid),
+                     batch_size=BATCH)
 
   def contact_term(x, R_i, R_j, on):
     fc, Ri, Rj, e = x[0], x[1:4], x[4:7], x[7:]
@@ -99,7 +106,8 @@ def local_hessians(displacement: Callable, radii, R, con, force, basis, k: int, 
       jnp.where(live[:, None], position_index[con.i], -1),
       jnp.where(live[:, None], position_index[j], -1),
       jnp.broadcast_to(strain_index, (c, s))], 1)
-  h_contact = jax.vmap(jax.hessian(contact_term))(x_contact, radii[con.i], radii[j], live)
+  h_contact = lax.map(lambda a: jax.hessian(contact_term)(*a),
+                      (x_contact, radii[con.i], radii[j], live), batch_size=BATCH)
   return (h_bubble, h_contact), (i_bubble, i_contact)
 
 
