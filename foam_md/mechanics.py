@@ -192,6 +192,9 @@ def moduli(scene, R, neighbor=None, relaxed: float = RELAXED, cg_tol: float = CG
       state outside the model's validity, or a state that is not relaxed.
   """
   check_scene(scene)
+  if 'perturbation' in energy_kwargs:
+    raise FoamInputError('moduli: perturbation is the strain the moduli differentiate in; '
+                         'deform the box instead (a Scene of the deformed box)')
   R = jnp.asarray(R)
   if neighbor is None:
     neighbor = scene.allocate(R)

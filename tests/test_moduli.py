@@ -335,6 +335,8 @@ def test_moduli_refuse_what_they_cannot_compute():
     with pytest.raises(FoamInputError, match=words) as error:
       mechanics.moduli(bad_scene, bad_R)
     assert '\n' not in str(error.value)
+  with pytest.raises(FoamInputError, match='perturbation'):
+    mechanics.moduli(scene, R, perturbation=np.eye(3))
 
 
 @functools.cache
