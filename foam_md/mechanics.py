@@ -269,7 +269,7 @@ def _sparse_moduli(scene, R, report, members, kwargs):
   blocks, index = cache['local', k](jnp.asarray(R), jax.tree_util.tree_map(jnp.asarray, con),
                                     jnp.asarray(force), jnp.asarray(STRAIN_BASIS), **kw)
   H = mw_hessian.joint_hessian(blocks, index, c + 3 * n + 6)
-  active = np.flatnonzero(np.asarray(con.mask) & (np.asarray(con.wall) < 0) & (force > 0))
+  active = np.flatnonzero(mw_hessian.active(con, force))
   positions = (c + 3 * members[:, None] + np.arange(3)).ravel()
   z = np.concatenate([active, positions])
   strain = c + 3 * n + np.arange(6)

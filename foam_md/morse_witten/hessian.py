@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from jax import lax
 from scipy import sparse
 
-from foam_md import physics
+from foam_md.morse_witten.problem import green, psi
 from foam_md.morse_witten.slots import build_slots
 
 # bubbles (or contacts) whose local Hessians are computed at once
@@ -37,7 +37,8 @@ def _unit(dR, valid):
   # an empty slot or padding pair has no vector: a fixed one keeps its
   # derivatives finite (its terms are multiplied by zero)
   dR = jnp.where(valid, dR, jnp.array([1., 0., 0.], dR.dtype))
-  return dR / jnp.linalg.norm(dR, axis=-1, keepdims=True), jnp.linalg.norm(dR, axis=-1)
+  d = jnp.linalg.norm(dR, axis=-1)
+  return dR / d[..., None], d
 
 
 def local_hessians(displacement: Callable, radii, R, con, force, basis, k: int, **kwargs):
@@ -61,7 +62,7 @@ def local_hessians(displacement: Callable, radii, R, con, force, basis, k: int, 
     ``-1`` a padding row.
   """
   n, c, s = R.shape[0], con.i.shape[0], basis.shape[0]
-  live = con.mask & (con.wall < 0) & (force > 0)
+  live = active(con, force, jnp)
   slots = build_slots(con.set(mask=live), n, k)
   f = jnp.where(live, force, 0.)
   strain = jnp.zeros(s, R.dtype)
@@ -77,7 +78,7 @@ def local_hessians(displacement: Callable, radii, R, con, force, basis, k: int, 
     dR = jax.vmap(lambda p: displacement(p, Rn, perturbation=P, **kwargs))(Rp)
     u, _ = _unit(dR, valid[:, None])
     use = valid[:, None] & valid[None, :] & ~jnp.eye(k, dtype=bool)
-    G = jnp.where(use, physics.green(jnp.where(use, u @ u.T, 0.), xp=jnp), 0.)
+    G = jnp.where(use, green(jnp.where(use, u @ u.T, 0.)), 0.)
     return -0.5 * fk @ G @ fk
 
   slot = jnp.minimum(slots.contact, c - 1)
@@ -96,7 +97,7 @@ def local_hessians(displacement: Callable, radii, R, con, force, basis, k: int, 
   def contact_term(x, R_i, R_j, on):
     fc, Ri, Rj, e = x[0], x[1:4], x[4:7], x[7:]
     _, d = _unit(displacement(Rj, Ri, perturbation=perturbation(e), **kwargs), on)
-    own = physics.psi(fc, R_i, xp=jnp) + physics.psi(fc, R_j, xp=jnp) - fc * (R_i + R_j - d)
+    own = psi(fc, R_i) + psi(fc, R_j) - fc * (R_i + R_j - d)
     return -jnp.where(on, own, 0.)
 
   j = jnp.where(live, con.j, 0)
@@ -111,9 +112,16 @@ def local_hessians(displacement: Callable, radii, R, con, force, basis, k: int, 
   return (h_bubble, h_contact), (i_bubble, i_contact)
 
 
+def active(con, force, xp=np):
+  """``[c]`` bool: the active contacts, bubble pairs carrying force
+  (``f > 0``), whose forces are variables of ``L``; ``xp``: NumPy (host) or
+  ``jax.numpy``."""
+  return xp.asarray(con.mask) & (xp.asarray(con.wall) < 0) & (xp.asarray(force) > 0)
+
+
 def most_active(con, force, n: int) -> int:
-  """The most active (``f > 0``) pair contacts of one bubble (host)."""
-  live = np.asarray(con.mask) & (np.asarray(con.wall) < 0) & (np.asarray(force) > 0)
+  """The most active pair contacts (:func:`active`) of one bubble (host)."""
+  live = active(con, force)
   count = np.bincount(np.asarray(con.i)[live], minlength=n) + np.bincount(
       np.asarray(con.j)[live], minlength=n)
   return int(count.max(initial=0))
