@@ -130,7 +130,8 @@ class Durian(Params, tag='durian', tag_field='name', kw_only=True):
       return durian_lib.durian_neighbor_list(space.displacement, neighbors.box, radii, self.k,
                                              self.alpha, walls, fixed=fixed, **neighbors.kwargs)
     neighbor_fn, energy_fn = contact_energy()
-    ij = contacts_lib.all_pairs(n)
+    # the table of all pairs only without a list: it has n^2 / 2 rows
+    ij = contacts_lib.all_pairs(n) if neighbors is None else None
 
     def report(R, neighbor=None, **kwargs):
       i, j = contacts_lib.neighbor_pairs(neighbor) if neighbor is not None else ij
