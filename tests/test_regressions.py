@@ -81,3 +81,20 @@ def test_second_morse_witten_run_reuses_the_compiled_chunk():
   # the start is the first iteration of the chunk program: one program
   assert eq._run_chunk._cache_size() == 1 and scene._evaluate._cache_size() == 1
   assert first.steps == second.steps and first.converged
+
+
+@pytest.mark.parametrize('model', [Durian(), MorseWitten()])
+def test_models_on_a_list_never_build_the_all_pairs_table(model, monkeypatch):
+  # Durian built the n (n - 1) / 2 pair table with a list too: 37 GB at
+  # 10^5 bubbles; the table is for scenes without a list only
+  from foam_md import contacts
+  built = []
+  all_pairs = contacts.all_pairs
+  monkeypatch.setattr(contacts, 'all_pairs', lambda n: built.append(n) or all_pairs(n))
+  atoms = structures.fcc_crystal(0.2, (3, 3, 3))
+  scene = Scene.from_atoms(atoms, model=model, neighbor_list=True)
+  R = atoms.positions + np.random.default_rng(0).normal(0., 0.01, atoms.positions.shape)
+  result = scene.equilibrate(R, max_steps=3, progress=False)
+  assert built == [] and result.steps == 3
+  Scene.from_atoms(atoms, model=model, neighbor_list=False)
+  assert built == [len(atoms)]
