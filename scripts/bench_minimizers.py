@@ -12,14 +12,16 @@ for minimisers of well-kept libraries, none written here:
 - ``fire``: foam_md's run (jax-md's FIRE, ``Scene.equilibrate``).
 - ``fire2``: ASE's ``FIRE2`` (FIRE 2.0, Guenole et al. 2020) on
   :class:`foam_md.calculator.FoamCalculator`, with FIRE's time steps (0.1,
-  at most 0.4) and ``maxstep`` lifted. ASE's defaults do not relax this foam:
-  their largest step, 1.0, is past the stability limit of the stiffest
-  contacts (30000 evaluations left the force at 1e-2 at N = 1000), and their
-  ``maxstep`` caps the whole system's displacement at 0.2 a step.
+  at most 0.4) and ``maxstep`` lifted (ASE's caps the whole system's
+  displacement at 0.2 a step). At N = 1000 it did not relax this foam either
+  way: 12000 evaluations left the largest force at 2.6e-2, and 30000 with
+  ASE's defaults (steps up to 1.0) at 1e-2.
 - ``precon_fire``: ASE's ``PreconFIRE`` with its ``Exp`` preconditioner (a
-  graph Laplacian of the bubbles' neighbours, Packwood et al. 2016), on the
-  same calculator. (jax-md's ``precon_fire_descent`` builds a dense
-  ``[n, n]`` graph: 80 GB at 10^5 bubbles.)
+  graph Laplacian of the bubbles' neighbours, Packwood et al. 2016) on the
+  same calculator, without its Armijo test (two energies a step). It is
+  slow here (the preconditioner is rebuilt in Python). jax-md's
+  ``precon_fire_descent`` builds a dense ``[n, n]`` graph: 80 GB at 10^5
+  bubbles.
 - ``lbfgs``, ``cg``: SciPy's L-BFGS-B and nonlinear CG on the jitted energy and
   gradient; ``newton``: SciPy's ``trust-krylov`` with jitted Hessian-vector
   products (``jax.jvp`` of the gradient), each product counted as one
