@@ -256,7 +256,10 @@ def test_a_signal_stops_the_run_and_keeps_its_record(tmp_path, signum, status):
   run = subprocess.Popen([str(exe), 'run', str(path), '--out', str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
   trajectory, deadline = out / 'trajectory.extxyz', time.monotonic() + 240
-  while not (trajectory.exists() and trajectory.stat().st_size > 0):
+  # the signal after the second frame (4 lines each: count, header, 2
+  # bubbles), so that the run has taken steps; after the first only, a
+  # loaded machine could stop it at step 0
+  while not (trajectory.exists() and trajectory.read_text().count('\n') >= 8):
     assert run.poll() is None, run.communicate()
     assert time.monotonic() < deadline
     time.sleep(0.02)
