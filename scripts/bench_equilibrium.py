@@ -57,6 +57,19 @@ def _relax(scene, positions, force_tol, max_steps, dt=None):
       converged=result.converged, energy=result.energy, stop_reason=result.stop_reason)
 
 
+def foam_config(model, n: int, seed: int = 0, **equilibrate):
+  """The benchmark's random foam as a :class:`foam_md.config.Config`:
+  ``n`` bubbles at :data:`LIQUID_FRACTION`, lognormal radii of spread
+  :data:`POLYDISPERSITY`, no trajectory; ``equilibrate``: keys of
+  ``[equilibrate]``."""
+  from foam_md import config
+  return config.Config(
+      model=model,
+      structure=config.Random(n_bubbles=n, liquid_fraction=LIQUID_FRACTION,
+                              polydispersity=POLYDISPERSITY, seed=seed),
+      equilibrate=config.Equilibrate(**equilibrate), output=config.Output(trajectory=False))
+
+
 def _set_capacity_multiplier(value):
   """Give jax-md's neighbour lists this ``capacity_multiplier`` (an experiment)."""
   from foam_md.neighbors import NeighborPolicy
@@ -129,20 +142,15 @@ def one(spec: dict) -> dict:
   import jax
   jax.config.update('jax_enable_x64', not spec['float32'])
   import numpy as np
-  from foam_md import config, runner
+  from foam_md import runner
   if spec.get('capacity_multiplier'):
     _set_capacity_multiplier(spec['capacity_multiplier'])
   from foam_md.models import Durian, MorseWitten
   model = {'durian': Durian, 'morse_witten': MorseWitten}[spec['model']]()
   dtype = np.float32 if spec['float32'] else np.float64
   force_tol = model.default_force_tol(dtype) if spec['float32'] else FORCE_TOL
-  cfg = config.Config(
-      model=model,
-      structure=config.Random(n_bubbles=spec['n'], liquid_fraction=LIQUID_FRACTION,
-                              polydispersity=POLYDISPERSITY, seed=0),
-      equilibrate=config.Equilibrate(force_tol=force_tol, float32=spec['float32'],
-                                     skin=spec['skin'], max_steps=spec['max_steps']),
-      output=config.Output(trajectory=False))
+  cfg = foam_config(model, spec['n'], force_tol=force_tol, float32=spec['float32'],
+                    skin=spec['skin'], max_steps=spec['max_steps'])
   t = time.perf_counter()
   scene = runner.build_scene(cfg)
   row = dict(spec, device=jax.devices()[0].platform, structure_s=time.perf_counter() - t,
@@ -184,14 +192,10 @@ def evaluate_in_float64(spec: dict) -> dict:
   import jax
   jax.config.update('jax_enable_x64', True)
   import numpy as np
-  from foam_md import config, runner
+  from foam_md import runner
   from foam_md.models import Durian, MorseWitten
   model = {'durian': Durian, 'morse_witten': MorseWitten}[spec['model']]()
-  cfg = config.Config(
-      model=model,
-      structure=config.Random(n_bubbles=spec['n'], liquid_fraction=LIQUID_FRACTION,
-                              polydispersity=POLYDISPERSITY, seed=0),
-      equilibrate=config.Equilibrate(skin=spec['skin']), output=config.Output(trajectory=False))
+  cfg = foam_config(model, spec['n'], skin=spec['skin'])
   scene = runner.build_scene(cfg)
   evaluation = scene.evaluate(np.load(spec['save']).astype(np.float64))
   return dict(energy=float(evaluation.contact_energy + evaluation.external_energy),

@@ -63,24 +63,22 @@ class Converged(Exception):
 
 
 def packing(n, seed):
-  from foam_md import config, runner
+  from foam_md import runner
   from foam_md.models import Durian
-  from bench_equilibrium import LIQUID_FRACTION, POLYDISPERSITY
-  cfg = config.Config(
-      model=Durian(), structure=config.Random(n_bubbles=n, liquid_fraction=LIQUID_FRACTION,
-                                              polydispersity=POLYDISPERSITY, seed=seed),
-      output=config.Output(trajectory=False))
-  return runner.build_scene(cfg)
+  from bench_equilibrium import foam_config
+  return runner.build_scene(foam_config(Durian(), n, seed))
 
 
 def run_fire(scene, budget, counter):
-  # three runs, each to one tolerance: a run is deterministic, so each is
-  # the start of the next, and its steps are its force evaluations
+  import numpy as np
+  result = scene.equilibrate(force_tol=TOLS[-1], max_steps=budget, progress=False)
+  # a step's force is its one evaluation; a run to a tolerance stops at the
+  # first step whose largest force is at most that (its history's step)
+  history = result.history
   for tol in TOLS:
-    result = scene.equilibrate(force_tol=tol, max_steps=budget, progress=False)
-    if not result.converged:
-      break
-    counter.first[tol] = int(result.steps)
+    reached = np.flatnonzero(history.max_force <= tol)
+    if reached.size:
+      counter.first[tol] = int(history.step[reached[0]])
   counter.n, counter.last, counter.energy = int(result.steps), result.max_force, float(result.energy)
 
 
@@ -115,6 +113,7 @@ def run_scipy(scene, budget, counter, name):
   import scipy.optimize
   from foam_md.durian import durian
   n = scene.n
+  # all pairs: SciPy's steps may move bubbles past any neighbour list's skin
   energy = durian(scene.space.displacement, scene.radii, k=scene.model.k, alpha=scene.model.alpha)
   value_and_grad = jax.jit(jax.value_and_grad(lambda x: energy(jnp.reshape(x, (n, 3)))))
   hvp = jax.jit(lambda x, v: jax.jvp(jax.grad(lambda y: energy(jnp.reshape(y, (n, 3)))),
