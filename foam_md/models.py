@@ -103,7 +103,7 @@ class Durian(Params, tag='durian', tag_field='name', kw_only=True):
   alpha: Annotated[float, Meta(gt=1, le=10)] = 2.0
   force_threshold: Annotated[float, Meta(gt=0)] = physics.ACCURATE_FORCE
   default_dt = 0.1
-  # memory of a run per bubble (foam_md.limits): positions, forces, FIRE
+  # memory of a run per bubble (foam_md.app.limits): positions, forces, FIRE
   # state and neighbour list, with jit's temporaries; a rough upper estimate
   bytes_per_bubble = 4_000
 

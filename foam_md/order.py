@@ -38,7 +38,7 @@ import freud
 import numpy as np
 from ase.build import bulk
 
-from foam_md.outputs import in_hoomd_box
+from foam_md.io.outputs import in_hoomd_box
 
 CLASSES = ('fcc', 'hcp', 'bcc', 'disordered', 'surface')
 LATTICES = CLASSES[:3]

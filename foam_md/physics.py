@@ -17,7 +17,7 @@ Arguments shared by the functions:
   f: contact forces >= 0 (gamma R0), any shape.
   R: bubble radius (R0), broadcast against ``f``.
   xp: the array module, NumPy (the default, for the mesh code of
-    ``foam_md.shapes`` and the references of ``foam_md.analytic``) or
+    ``foam_md.viz.shapes`` and the references of ``foam_md.analytic``) or
     ``jax.numpy`` (the differentiable solver); this module imports no JAX.
 Each returns an array of the broadcast shape of its array arguments.
 """

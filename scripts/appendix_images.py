@@ -24,9 +24,9 @@ jax.config.update('jax_enable_x64', True)
 
 import numpy as np  # noqa: E402
 
-from foam_md import config  # noqa: E402
-from foam_md.render import render_path  # noqa: E402
-from foam_md.runner import run_config  # noqa: E402
+from foam_md.app import config  # noqa: E402
+from foam_md.viz.render import render_path  # noqa: E402
+from foam_md.app.runner import run_config  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent.parent / 'configs'
 SECTION_Y = ((0., 1., 0.), 0.)  # the plane y = 0, seen from +y

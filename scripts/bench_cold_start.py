@@ -30,8 +30,8 @@ def listen(event, duration, **kw):
   if event.endswith('backend_compile_duration'):
     compiles[kw.get('fun_name', '?')] += duration
 jax.monitoring.register_event_duration_secs_listener(listen)
-import foam_md.cli
-code = foam_md.cli.main(['run', sys.argv[1], '--out', tempfile.mkdtemp(), '--force', '--quiet'])
+import foam_md.app.cli
+code = foam_md.app.cli.main(['run', sys.argv[1], '--out', tempfile.mkdtemp(), '--force', '--quiet'])
 print(json.dumps({'exit': code, 'wall': time.perf_counter() - t0, 'compiles': compiles}))
 '''
 

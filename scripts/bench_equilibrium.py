@@ -8,7 +8,7 @@
 Packings: ``[structure] kind = "random"`` at liquid fraction 0.3 (inside the
 Morse-Witten range), lognormal radii of spread 0.1, seed 0, periodic. Durian
 runs FIRE from the packing; Morse-Witten first relaxes it with Durian springs
-as ``foam-md run`` does (:func:`foam_md.runner.start_positions`), then runs
+as ``foam-md run`` does (:func:`foam_md.app.runner.start_positions`), then runs
 its own FIRE. Each phase reports its steps, the neighbour-list rebuilds inside
 its chunks, the compile time (its first call, which evaluates the start) and
 the run time; a row also gives the structure build, the wall time of the
@@ -58,11 +58,11 @@ def _relax(scene, positions, force_tol, max_steps, dt=None):
 
 
 def foam_config(model, n: int, seed: int = 0, **equilibrate):
-  """The benchmark's random foam as a :class:`foam_md.config.Config`:
+  """The benchmark's random foam as a :class:`foam_md.app.config.Config`:
   ``n`` bubbles at :data:`LIQUID_FRACTION`, lognormal radii of spread
   :data:`POLYDISPERSITY`, no trajectory; ``equilibrate``: keys of
   ``[equilibrate]``."""
-  from foam_md import config
+  from foam_md.app import config
   return config.Config(
       model=model,
       structure=config.Random(n_bubbles=n, liquid_fraction=LIQUID_FRACTION,
@@ -114,7 +114,7 @@ def _phases(scene, positions, cfg, spec, dtype, host_rebuild=True) -> tuple:
   pre-relaxation, then the main run) from ``positions``;
   ``host_rebuild=False``: with jax-md's rebuild in the chunks."""
   import numpy as np
-  from foam_md import runner
+  from foam_md.app import runner
   from foam_md.models import Durian
   from foam_md.scene import Scene
   if not host_rebuild:
@@ -142,7 +142,7 @@ def one(spec: dict) -> dict:
   import jax
   jax.config.update('jax_enable_x64', not spec['float32'])
   import numpy as np
-  from foam_md import runner
+  from foam_md.app import runner
   if spec.get('capacity_multiplier'):
     _set_capacity_multiplier(spec['capacity_multiplier'])
   from foam_md.models import Durian, MorseWitten
@@ -192,7 +192,7 @@ def evaluate_in_float64(spec: dict) -> dict:
   import jax
   jax.config.update('jax_enable_x64', True)
   import numpy as np
-  from foam_md import runner
+  from foam_md.app import runner
   from foam_md.models import Durian, MorseWitten
   model = {'durian': Durian, 'morse_witten': MorseWitten}[spec['model']]()
   cfg = foam_config(model, spec['n'], skin=spec['skin'])

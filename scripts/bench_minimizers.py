@@ -63,7 +63,7 @@ class Converged(Exception):
 
 
 def packing(n, seed):
-  from foam_md import runner
+  from foam_md.app import runner
   from foam_md.models import Durian
   from bench_equilibrium import foam_config
   return runner.build_scene(foam_config(Durian(), n, seed))

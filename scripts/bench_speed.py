@@ -256,9 +256,9 @@ import jax
 t1 = time.perf_counter()
 {pre}
 t2 = time.perf_counter()
-import foam_md.runner
+import foam_md.app.runner
 t3 = time.perf_counter()
-print(t1 - t0, t2 - t1, t3 - t2, 'foam_md.shapes' in sys.modules, 'jax_md.energy' in sys.modules)
+print(t1 - t0, t2 - t1, t3 - t2, 'foam_md.viz.shapes' in sys.modules, 'jax_md.energy' in sys.modules)
 '''
 
 
@@ -478,7 +478,7 @@ def report(rows, rss, start, cli, saves):
     p('')
     p('Start-up (imports, s):')
     p('')
-    p('| case | import jax | import jax_md | import foam_md.runner | total | shapes loaded | jax_md.energy loaded |')
+    p('| case | import jax | import jax_md | import foam_md.app.runner | total | shapes loaded | jax_md.energy loaded |')
     p('|---|---|---|---|---|---|---|')
     for r in start:
       p(f"| {r['case']} | {r['jax_s']:.2f} | {r['jax_md_s']:.2f} | {r['foam_md_s']:.2f} | {r['total_s']:.2f} | "

@@ -250,7 +250,7 @@ def plot(points, path, args):
 
 
 def pictures(examples, out, log):
-  from foam_md.render import render_path
+  from foam_md.viz.render import render_path
   made = []
   for (model, name), results in sorted(examples.items()):
     slug = ''.join(c if c.isalnum() else '_' for c in name).strip('_')

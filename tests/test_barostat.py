@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from foam_md import analytic, config, runner, structures
+from foam_md import analytic, structures
+
+from foam_md.app import config, runner
 from foam_md.barostat import relax_at_pressure
 from foam_md.errors import FoamInputError
 from foam_md.models import Durian, MorseWitten

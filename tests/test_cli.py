@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import ase.io
 
-from foam_md import cli, config
+from foam_md.app import cli, config
 from foam_md.errors import FoamInputError
 
 CONFIGS = Path(__file__).resolve().parent.parent / 'configs'
@@ -228,7 +228,7 @@ def test_structure_file_is_read_relative_to_the_config(tmp_path, capsys, monkeyp
 
 
 def test_batched_r0_sweep_matches_the_sequential_sweep(tmp_path):
-  from foam_md.runner import run_config
+  from foam_md.app.runner import run_config
   # sweep.batch runs the points as one vmapped chunk; every point ends where
   # its own run ends, on the analytic Durian r* = (r0 + 1/2) / 1.5
   text = PAIR + '\n[sweep]\nr0 = [0.5, 0.8, 0.95]\n'
@@ -284,7 +284,8 @@ def test_trajectory_frames_are_written_whole(tmp_path):
   # the middle of handing one over (here: half a frame, then the pipe closes,
   # as when the run is gone) leaves only whole frames in the file
   import struct
-  from foam_md import outputs, structures
+  from foam_md import structures
+  from foam_md.io import outputs
   atoms = structures.fcc_cluster(0.2)
   writer = outputs.TrajectoryWriter(tmp_path / 't.extxyz', atoms)
   for step in range(3):
@@ -303,7 +304,7 @@ def test_trajectory_frames_are_written_whole(tmp_path):
 
 
 def test_summary_prints_no_negative_zero():
-  from foam_md.runner import summary_line
+  from foam_md.app.runner import summary_line
   line = summary_line({'model': 'morse_witten', 'n_bubbles': 1, 'converged': True, 'steps': 0,
                        'max_force': -0.0, 'energy': {'total': -0.0, 'contacts': -0.0,
                                                      'external': -0.0},

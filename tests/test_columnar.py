@@ -190,7 +190,7 @@ def test_uniform_packings_of_hard_spheres():
 def test_column_structure_in_results_and_summary(zigzag):
   # what the runner writes: results.json's column_structure and the summary line's end
   from foam_md.deform import Deformable
-  from foam_md.runner import summary_line
+  from foam_md.app.runner import summary_line
   scene, start, _, settings = zigzag
   state = Deformable(scene, start, axis=2, **settings).relax(np.diag([1., 1., 1. / STRETCH]))
   results = columnar.annotate({**scene.describe(), **state.to_json(), 'converged': True,

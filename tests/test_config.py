@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import ase.io
 
-from foam_md import cli, config
-from foam_md.config import Config, Equilibrate, FccCluster, Output, Pair, Sweep
+from foam_md.app import cli, config
+from foam_md.app.config import Config, Equilibrate, FccCluster, Output, Pair, Sweep
 from foam_md.errors import FoamInputError
 from foam_md.external import Gravity, HarmonicCage
 from foam_md.models import Durian, MorseWitten
@@ -67,7 +67,7 @@ def test_a_toml_integer_reaches_the_run_as_a_float(tmp_path):
   cfg = config.loads(PAIR + '[equilibrate]\ndt = 1\nskin = 1\n')
   assert type(cfg.equilibrate.dt) is float and type(cfg.equilibrate.skin) is float
   assert type(Equilibrate(dt=1).dt) is float  # the same from Python
-  from foam_md.runner import run_config
+  from foam_md.app.runner import run_config
   results = run_config(cfg, tmp_path / 'run', log=lambda *_: None)
   assert type(results['config']['equilibrate']['dt']) is float
 

@@ -13,7 +13,7 @@ import pytest
 from foam_md import analytic, physics
 from foam_md import durian as durian_lib
 from foam_md import morse_witten as mw
-from foam_md.config import loads
+from foam_md.app.config import loads
 from foam_md.errors import FoamInputError
 from foam_md.external import Gravity
 from foam_md.models import Durian, MorseWitten
@@ -145,8 +145,8 @@ def test_tube_in_render_and_export(tmp_path, mw_pressed):
 
   import trimesh
 
-  from foam_md.render import render_path
-  from foam_md.shapes import export_scene
+  from foam_md.viz.render import render_path
+  from foam_md.viz.shapes import export_scene
   scene, result, _ = mw_pressed
   results = {**scene.describe(), 'positions': np.asarray(result.position).tolist(),
              **scene.analyse(result.position).to_json()}

@@ -17,7 +17,9 @@ import pytest
 from ase import Atoms
 from ase.neighborlist import neighbor_list
 
-from foam_md import config, deform, runner, structures
+from foam_md import deform, structures
+
+from foam_md.app import config, runner
 from foam_md.deform import Deformable, path_gradient, path_stress
 from foam_md.errors import FoamInputError
 from foam_md.models import Durian, MorseWitten
@@ -224,7 +226,7 @@ def test_strain_path_run_writes_sweep_and_plot(tmp_path):
   assert float(rows[2]['stress_yz']) == pytest.approx(results['sweep'][2]['stress'][1][2])
   assert [(r['rearranged'], r['contacts_made'], r['contacts_broken']) for r in rows] == [
       ('', '', ''), ('False', '0', '0'), ('False', '0', '0')]
-  from foam_md import plots
+  from foam_md.viz import plots
   names = [p.name for p in plots.plot_run(tmp_path / 'run')]
   assert 'stress_strain.png' in names
   assert plots.read_path(tmp_path / 'run' / 'sweep.csv')['rearranged'].tolist() == [False] * 3

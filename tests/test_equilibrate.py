@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import pytest
 import ase.io
 
-from foam_md import bubbles, outputs, structures
+from foam_md import bubbles, structures
+
+from foam_md.io import outputs
 from foam_md.equilibrate import Equilibrator
 from foam_md.observers import Observer
 from foam_md.external import HarmonicCage

@@ -24,7 +24,7 @@ import gsd.hoomd
 import numpy as np
 import pytest
 
-from foam_md.outputs import read_trajectory
+from foam_md.io.outputs import read_trajectory
 
 N_BUBBLES = 300
 SCENE = f"""
@@ -61,7 +61,7 @@ def scene(tmp_path_factory):
 def start(scene, name, config='scene.toml'):
   env = dict(os.environ, FOAM_MD_CACHE=str(scene / 'cache'))
   out = scene / name
-  proc = subprocess.Popen([sys.executable, '-m', 'foam_md.cli', 'run', str(scene / config),
+  proc = subprocess.Popen([sys.executable, '-m', 'foam_md.app.cli', 'run', str(scene / config),
                            '--out', str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                           text=True, env=env)
   return proc, out

@@ -1,4 +1,4 @@
-"""GSD trajectories (foam_md.outputs): HOOMD's schema, read back by gsd.hoomd
+"""GSD trajectories (foam_md.io.outputs): HOOMD's schema, read back by gsd.hoomd
 and by foam_md's reader, chosen by the extension of ``[output] trajectory``;
 render and plot read them like extended XYZ."""
 import json
@@ -7,7 +7,13 @@ import gsd.hoomd
 import numpy as np
 import pytest
 
-from foam_md import bubbles, cli, config, outputs, plots, render
+from foam_md import bubbles
+
+from foam_md.app import cli, config
+
+from foam_md.io import outputs
+
+from foam_md.viz import plots, render
 from foam_md.errors import FoamInputError
 
 N = 12
@@ -216,7 +222,7 @@ def test_a_sweep_writes_one_gsd_frame_per_point_and_structure_order_opts_out(tmp
       '\n[sweep]\nliquid_fraction = [0.2, 0.25]\n'
   (tmp_path / 'scene.toml').write_text(text)
   cfg = config.load(tmp_path / 'scene.toml')
-  from foam_md.runner import run_config
+  from foam_md.app.runner import run_config
   results = run_config(cfg, tmp_path / 'run', log=lambda line: None)
   frames = outputs.read_trajectory(tmp_path / 'run' / 'trajectory.gsd')
   assert len(frames) == 2

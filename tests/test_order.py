@@ -11,8 +11,12 @@ from scipy.spatial import ConvexHull, Voronoi
 from scipy.special import sph_harm_y
 from scipy.stats import special_ortho_group
 
-from foam_md import config, order, plots, structures
-from foam_md.runner import run_config
+from foam_md import order, structures
+
+from foam_md.app import config
+
+from foam_md.viz import plots
+from foam_md.app.runner import run_config
 
 SPACING = 2.1  # nearest-neighbour distance of the test crystals (R0)
 

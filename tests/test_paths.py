@@ -13,12 +13,14 @@ import numpy as np
 import pytest
 from jax_md import dataclasses
 
-from foam_md import analytic, bubbles, cli, config, minimize, space, structures
+from foam_md import analytic, bubbles, minimize, space, structures
+
+from foam_md.app import cli, config
 from foam_md.equilibrate import MAX_REGROWTHS, STOP_REASONS, Equilibrator, LEFT_RANGE
 from foam_md.external import HarmonicCage
 from foam_md.interaction import Interaction
 from foam_md.models import Durian, MorseWitten
-from foam_md.runner import run_config, start_positions
+from foam_md.app.runner import run_config, start_positions
 from foam_md.scene import Scene
 
 PAIR = """

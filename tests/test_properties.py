@@ -11,7 +11,7 @@ Every config, valid or not, ends in one of two ways:
 
 Configs are generated as Python data and written as TOML by a small writer
 below (it writes ``nan``, ``inf`` and integers of any size, which a library
-writer would refuse). Runs call ``foam_md.cli.main`` in this process: JAX
+writer would refuse). Runs call ``foam_md.app.cli.main`` in this process: JAX
 bakes radii, spring constants and tolerances into the compiled program, so
 each new value costs a compilation (2-3 s Durian, ~10 s Morse-Witten on 2
 cores); the valid runs therefore draw those from a few values and vary
@@ -33,7 +33,7 @@ import pytest
 from hypothesis.errors import InvalidArgument
 from hypothesis import HealthCheck, Phase, given, note, settings, strategies as st
 
-from foam_md import cli
+from foam_md.app import cli
 
 ERROR_PREFIX = 'foam-md: error: '
 # capsys and the session folder are reused across examples on purpose: each
@@ -747,7 +747,7 @@ CHILD = textwrap.dedent('''
     def alarm(*_):
       raise TimeoutError('took longer than 60 s')
     signal.signal(signal.SIGALRM, alarm)
-    from foam_md import cli
+    from foam_md.app import cli
     for line in sys.stdin:
       case = json.loads(line)
       err, out = io.StringIO(), io.StringIO()

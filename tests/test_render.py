@@ -1,4 +1,4 @@
-"""Pictures of runs: render_path backends, cross-sections, plot_run (foam_md.render, foam_md.plots)."""
+"""Pictures of runs: render_path backends, cross-sections, plot_run (foam_md.viz.render, foam_md.viz.plots)."""
 import importlib.util
 import json
 import shutil
@@ -12,7 +12,7 @@ import trimesh
 from matplotlib.colors import rgb_to_hsv, to_rgb
 from matplotlib.image import imread
 
-from foam_md import plots, render, shapes
+from foam_md.viz import plots, render, shapes
 from foam_md.physics import single_contact_displacement
 from foam_md.errors import FoamInputError
 

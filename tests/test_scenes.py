@@ -3,7 +3,7 @@ here from the physics (docs/physics.md), not from the run itself.
 
 (test_cli.py runs mw_fcc_fixed_cage and durian_fcc_harmonic_cage for their
 symmetry; the cage cell's force balance is checked here.) Each config runs
-once, through foam_md.runner.run_config, in float64 (conftest.py).
+once, through foam_md.app.runner.run_config, in float64 (conftest.py).
 """
 import csv
 from pathlib import Path
@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from foam_md import analytic, config
-from foam_md.runner import build_scene, run_config
+from foam_md import analytic
+
+from foam_md.app import config
+from foam_md.app.runner import build_scene, run_config
 
 CONFIGS = Path(__file__).resolve().parent.parent / 'configs'
 PI = np.pi

@@ -1,11 +1,13 @@
-"""Bubble meshes: volume, centroid, facets and export (foam_md.shapes)."""
+"""Bubble meshes: volume, centroid, facets and export (foam_md.viz.shapes)."""
 import json
 
 import numpy as np
 import pytest
 import trimesh
 
-from foam_md import analytic, physics, shapes
+from foam_md import analytic, physics
+
+from foam_md.viz import shapes
 from foam_md.errors import FoamInputError
 
 FCC = np.array([[1, 1, 0], [1, -1, 0], [-1, 1, 0], [-1, -1, 0], [1, 0, 1], [1, 0, -1],

@@ -1,4 +1,4 @@
-"""Sweeps as Dask tasks (foam_md.tasks): the numbers of the serial sweep from
+"""Sweeps as Dask tasks (foam_md.app.tasks): the numbers of the serial sweep from
 two worker processes, resumable, and a failed point, or one whose worker
 died, reported without losing the others."""
 import csv
@@ -10,9 +10,9 @@ import cloudpickle
 import numpy as np
 import pytest
 
-from foam_md import cli, config, tasks
+from foam_md.app import cli, config, tasks
 from foam_md.errors import FoamInputError
-from foam_md.runner import run_config
+from foam_md.app.runner import run_config
 
 # 24 Durian bubbles, three random packings: each point ~1 s of FIRE
 SWEEP = """

@@ -28,7 +28,11 @@ import msgspec.toml
 import numpy as np
 from msgspec import Meta
 
-from foam_md import barostat, bubbles, deform, limits, outputs, structures
+from foam_md import barostat, bubbles, deform, structures
+
+from foam_md.app import limits
+
+from foam_md.io import outputs
 from foam_md.errors import FoamInputError
 from foam_md.external import Gravity, HarmonicCage
 from foam_md.models import Durian, MorseWitten
@@ -358,7 +362,7 @@ class Output(Params, kw_only=True):
   """``trajectory``: ``true`` writes ``trajectory.extxyz``, ``false`` no
   trajectory, a file name ending in ``.extxyz`` or ``.gsd`` that file in the
   run directory, in the format its extension names
-  (:func:`foam_md.outputs.trajectory_file`); ``frame_every``: steps
+  (:func:`foam_md.io.outputs.trajectory_file`); ``frame_every``: steps
   between its frames (default: one per chunk; it does not change the chunk);
   ``structure_order``: add each state's ``structure_order``
   (:mod:`foam_md.order`) to ``results.json`` (about 9 s for 10^5 bubbles)."""

@@ -1,6 +1,6 @@
 """Pictures of foams: deformed bubbles in 3D, or a 2D cross-section.
 
-`render_path` draws a run's bubbles (shapes from `foam_md.shapes`) translucent
+`render_path` draws a run's bubbles (shapes from `foam_md.viz.shapes`) translucent
 and lit, facets darker with their rims outlined, fixed bubbles in another
 colour, walls as translucent planes (cylinders as tubes) and a periodic box
 as lines. No display and no GPU are needed.
@@ -39,8 +39,8 @@ from matplotlib.patches import Circle
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
 from foam_md.errors import FoamInputError
-from foam_md.outputs import read_trajectory
-from foam_md.shapes import scene_meshes, tube_meshes
+from foam_md.io.outputs import read_trajectory
+from foam_md.viz.shapes import scene_meshes, tube_meshes
 
 FREE_COLOUR = '#6fa8dc'
 FIXED_COLOUR = '#e69138'
@@ -177,7 +177,7 @@ def load_scene(source):
 
 
 def read_frame(path, index):
-  """One frame of a trajectory (.extxyz or .gsd, :func:`foam_md.outputs.read_trajectory`)
+  """One frame of a trajectory (.extxyz or .gsd, :func:`foam_md.io.outputs.read_trajectory`)
   as a dictionary.
 
   Returns {'positions' [n, 3], 'radii' [n], 'fixed' [n] bool, 'box' (3x3

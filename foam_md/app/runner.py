@@ -1,4 +1,4 @@
-"""Run a scene described by a config (see :mod:`foam_md.config`).
+"""Run a scene described by a config (see :mod:`foam_md.app.config`).
 
 :func:`run_config` builds the structure and the :class:`~foam_md.scene.Scene`
 and hands over to :func:`run_single` (one equilibration, its trajectory
@@ -24,10 +24,12 @@ from typing import Callable, Optional
 import msgspec
 import numpy as np
 
-from foam_md import barostat, bubbles, columnar, deform, mechanics, order, outputs, precision
-from foam_md.config import Config, File, Random, Sweep
+from foam_md import barostat, bubbles, columnar, deform, mechanics, order, precision
+
+from foam_md.io import outputs
+from foam_md.app.config import Config, File, Random, Sweep
 from foam_md.errors import FoamInputError
-from foam_md.limits import check_size
+from foam_md.app.limits import check_size
 from foam_md.equilibrate import Result
 from foam_md.observers import Observer
 from foam_md.models import Durian
@@ -340,18 +342,18 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
   """Run a config, writing into ``out_dir``; returns the results.
 
   Args:
-    cfg: the config (:func:`foam_md.config.load`).
+    cfg: the config (:func:`foam_md.app.config.load`).
     out_dir: run directory; outputs already there are refused unless ``overwrite``.
     log: called with each line of the summary.
     config_path: the config's file: a relative structure file is read from
       its folder, and ``results.json`` records it.
     client: a ``distributed.Client``: the sweep's points run as its tasks
-      (:mod:`foam_md.tasks`; resumable) instead of one after another here.
+      (:mod:`foam_md.app.tasks`; resumable) instead of one after another here.
     compilation_cache: the tasks' processes use the persistent compilation
-      cache (:func:`foam_md.cli.enable_compilation_cache`).
+      cache (:func:`foam_md.app.cli.enable_compilation_cache`).
   """
   if client is not None:
-    from foam_md import tasks
+    from foam_md.app import tasks
     tasks.check(cfg)
   t = time.perf_counter()
   base = Path(config_path).parent if config_path is not None else None
@@ -374,7 +376,7 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
     elif sweep.parameter is None:
       results, history, run_timings = run_single(cfg, out, scene, log, interrupt)
     elif client is not None:
-      from foam_md import tasks
+      from foam_md.app import tasks
       results, history, run_timings = tasks.run_sweep(cfg, out, client, log, config_path,
                                                       interrupt, compilation_cache)
     else:

@@ -7,7 +7,7 @@ input print one line (``foam-md: error: ...``) without a traceback, and
 nothing is written; 130 (SIGINT) or 143 (SIGTERM), 128 + the signal's number
 as a shell reports it, for a run stopped by a signal, which still writes
 ``results.json`` (``interrupted``: true) and ``history.csv`` for what it
-did (:class:`foam_md.runner.Interrupt`); a second signal, or one before the
+did (:class:`foam_md.app.runner.Interrupt`); a second signal, or one before the
 run starts, ends it with one line and writes nothing more. ``run`` switches the whole process to float64 (unless the
 config asks for float32) and on to a persistent compilation cache
 (:func:`use_float64`, :func:`enable_compilation_cache`). Heavy modules are
@@ -25,17 +25,17 @@ from foam_md.errors import FoamInputError
 
 
 def _run(args):
-  from foam_md import config
+  from foam_md.app import config
   cfg = config.load(args.config)
   use_float64(not cfg.equilibrate.float32)
   enable_compilation_cache()
-  from foam_md.runner import run_config
+  from foam_md.app.runner import run_config
   out = Path(args.out) if args.out else Path('runs') / Path(args.config).stem
   log = (lambda line: None) if args.quiet else print
   if args.workers is None and args.scheduler is None:
     results = run_config(cfg, out, overwrite=args.force, log=log, config_path=args.config)
   else:
-    from foam_md import tasks
+    from foam_md.app import tasks
     tasks.check(cfg)  # before a cluster starts
     with tasks.connect(args.workers, args.scheduler) as client:
       results = run_config(cfg, out, overwrite=args.force, log=log, config_path=args.config,
@@ -94,7 +94,7 @@ def enable_compilation_cache() -> None:
 
 
 def _render(args):
-  from foam_md import render
+  from foam_md.viz import render
   path = render.render_path(args.source, args.out, backend=args.backend,
                             subdivisions=args.subdivisions, capped=not args.uncapped,
                             overwrite=args.force)
@@ -103,7 +103,7 @@ def _render(args):
 
 
 def _export(args):
-  from foam_md import render, shapes
+  from foam_md.viz import render, shapes
   path = shapes.export_scene(render.load_scene(args.source), args.out, overwrite=args.force,
                              subdivisions=args.subdivisions, capped=not args.uncapped)
   print(f'wrote {path}')
@@ -111,7 +111,7 @@ def _export(args):
 
 
 def _plot(args):
-  from foam_md import plots
+  from foam_md.viz import plots
   paths = plots.plot_run(args.run_dir, args.out, overwrite=args.force)
   print('wrote ' + ', '.join(str(p) for p in paths))
   return 0

@@ -64,7 +64,7 @@ def check_magnitudes(value, where, key):
 
 
 def check_size(cfg, n: int, box_sides, key: str) -> None:
-  """Refuse a scene of ``n`` bubbles (a :class:`foam_md.config.Config` ``cfg``; (periodic box sides ``box_sides`` in R0,
+  """Refuse a scene of ``n`` bubbles (a :class:`foam_md.app.config.Config` ``cfg``; (periodic box sides ``box_sides`` in R0,
   or None) whose run would not fit: above MAX_BUBBLES, or above MEMORY_MAX
   bytes by the estimate above. ``key`` names what sets the size."""
   if n > MAX_BUBBLES:

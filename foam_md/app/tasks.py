@@ -4,13 +4,13 @@
     foam-md run sweep.toml --scheduler tcp://host:8786  # an existing cluster
 
 Point ``i`` of a ``[sweep]`` runs the config of that point alone
-(:meth:`foam_md.config.Config.point`: a sweep of its one value) as a run of
-its own, :func:`foam_md.runner.run_config` in a worker process, into
+(:meth:`foam_md.app.config.Config.point`: a sweep of its one value) as a run of
+its own, :func:`foam_md.app.runner.run_config` in a worker process, into
 ``points/NNN/`` of the run directory (``results.json``, ``history.csv``,
 ``sweep.csv``, its trajectory frame). The sweep's ``results.json``,
 ``sweep.csv``, ``history.csv`` (its last point's) and trajectory (a frame per
 point) are then assembled from the points, with the same numbers as the
-serial run (:func:`foam_md.runner.run_sweep`) of the whole config.
+serial run (:func:`foam_md.app.runner.run_sweep`) of the whole config.
 
 A point is complete when its ``results.json`` (written last, atomically, by
 ``run_config``) records the point's config unchanged, no error and no
@@ -42,8 +42,10 @@ from typing import Callable, Optional
 import msgspec
 import numpy as np
 
-from foam_md import bubbles, outputs
-from foam_md.config import Config
+from foam_md import bubbles
+
+from foam_md.io import outputs
+from foam_md.app.config import Config
 from foam_md.equilibrate import History
 from foam_md.errors import FoamInputError
 
@@ -114,7 +116,7 @@ def run_point(cfg: Config, index: int, out: Path, config_path=None,
   if read_point(out, cfg, index) is not None:
     return 'skipped'
   import jax
-  from foam_md import cli, runner
+  from foam_md.app import cli, runner
   jax.config.update('jax_enable_x64', not cfg.equilibrate.float32)
   if compilation_cache:
     cli.enable_compilation_cache()
@@ -142,7 +144,7 @@ def _error(status: Optional[str]) -> str:
 
 
 def _read_history(path: Path) -> History:
-  """A ``history.csv`` (:func:`foam_md.outputs.write_history`) read back."""
+  """A ``history.csv`` (:func:`foam_md.io.outputs.write_history`) read back."""
   table = np.genfromtxt(path, delimiter=',', skip_header=1, ndmin=2).reshape(-1, 4)
   return History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
 
@@ -156,11 +158,11 @@ def run_sweep(cfg: Config, out: Path, client, log: Callable = print, config_path
               interrupt=None, compilation_cache: bool = False):
   """Run the points of ``cfg``'s sweep as tasks of ``client`` and assemble
   the sweep's outputs in ``out`` (see the module docstring). ``interrupt``
-  (:class:`foam_md.runner.Interrupt`) stops waiting for the points left
+  (:class:`foam_md.app.runner.Interrupt`) stops waiting for the points left
   (complete ones stay for a rerun). Returns ``(results, history of the last
-  point, timings)`` as :func:`foam_md.runner.run_sweep` does."""
+  point, timings)`` as :func:`foam_md.app.runner.run_sweep` does."""
   import distributed
-  from foam_md.runner import SWEEP_KEYS, summary_line
+  from foam_md.app.runner import SWEEP_KEYS, summary_line
   t = time.perf_counter()
   parameter, values = cfg.sweep.parameter, cfg.sweep.values
   futures = {client.submit(run_point, cfg, i, out, config_path, compilation_cache,

@@ -1,0 +1,1 @@
+"""File formats: run directories, trajectories (extended XYZ, GSD), tables and their readers."""

@@ -1,0 +1,1 @@
+"""Pictures: deformed bubble meshes, rendered scenes and plots of run outputs."""
