@@ -98,6 +98,34 @@ def axial_length(box, axis: int) -> float:
   return float(abs(box[along[0], axis]))
 
 
+def check_target(scene, pressure: Optional[float] = None, axis: Optional[int] = None,
+                 force: Optional[float] = None) -> float:
+  """The target of :func:`relax_at_pressure` (the pressure, or with ``axis``
+  the axial stress ``force`` makes), every refusal of its arguments made:
+  a box that is not periodic, an axis the box has no length along, a target
+  that is not > 0."""
+  if axis is not None and axis not in (0, 1, 2):
+    raise FoamInputError(f'equilibrate.pressure_axis: expected 0, 1 or 2, got {axis!r}')
+  if not scene.space.periodic:
+    raise FoamInputError('equilibrate.pressure: a pressure needs a periodic box (free space has '
+                         'no volume)')
+  if force is not None:
+    if axis is None or pressure is not None:
+      raise FoamInputError('equilibrate.pressure: give a pressure, or an axis and a force')
+    # dE/dL = -stress_aa V / L, and axial scaling keeps V / L
+    box = scene.space.box
+    pressure = force * axial_length(box, axis) / abs(np.linalg.det(box))
+    where = 'axial force'
+  else:
+    where = 'equilibrate.pressure'
+  if pressure is None or not np.isfinite(pressure) or not pressure > 0:
+    raise FoamInputError(f'{where}: must be > 0, got {pressure!r} (foams only push: a foam at '
+                         'zero pressure has unjammed, and any larger box would do)')
+  if axis is not None:
+    axial_length(scene.space.box, axis)
+  return pressure
+
+
 def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
                       axis: Optional[int] = None, force: Optional[float] = None,
                       pressure_tol: float = PRESSURE_TOL, max_relaxations: int = MAX_RELAXATIONS,
@@ -123,25 +151,7 @@ def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
   Returns:
     a :class:`PressureState`.
   """
-  if axis is not None and axis not in (0, 1, 2):
-    raise FoamInputError(f'equilibrate.pressure_axis: expected 0, 1 or 2, got {axis!r}')
-  if not scene.space.periodic:
-    raise FoamInputError('equilibrate.pressure: a pressure needs a periodic box (free space has '
-                         'no volume)')
-  if force is not None:
-    if axis is None or pressure is not None:
-      raise FoamInputError('equilibrate.pressure: give a pressure, or an axis and a force')
-    # dE/dL = -stress_aa V / L, and axial scaling keeps V / L
-    box = scene.space.box
-    pressure = force * axial_length(box, axis) / abs(np.linalg.det(box))
-    where = 'axial force'
-  else:
-    where = 'equilibrate.pressure'
-  if pressure is None or not np.isfinite(pressure) or not pressure > 0:
-    raise FoamInputError(f'{where}: must be > 0, got {pressure!r} (foams only push: a foam at '
-                         'zero pressure has unjammed, and any larger box would do)')
-  if axis is not None:
-    axial_length(scene.space.box, axis)
+  pressure = check_target(scene, pressure, axis, force)
   body = Deformable(scene, positions, axis=axis, **equilibrate)
   count = [0]
 

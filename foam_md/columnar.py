@@ -200,20 +200,28 @@ def identify(positions, pairs, cylinder: Cylinder, period: Optional[float] = Non
 
 
 def column_structure(results: dict) -> Optional[dict]:
-  """``identify`` of a ``results.json`` dictionary (its ``positions``,
-  ``contacts`` that carry force between bubbles, its first cylindrical wall
-  and the box's length along the axis), as JSON; None without a cylinder."""
-  walls = [w for w in results.get('walls') or [] if w.get('kind') == 'cylinder']
-  if not walls:
+  """:func:`state_structure` of a ``results.json`` dictionary (its
+  ``positions``, ``box``, ``walls`` and ``contacts``)."""
+  walls = [Cylinder(radius=w['radius'], axis=tuple(w['axis']), center=tuple(w['center']))
+           for w in results.get('walls') or [] if w.get('kind') == 'cylinder']
+  return state_structure(results['positions'], results.get('box'), walls,
+                         results.get('contacts') or [])
+
+
+def state_structure(positions, box, walls, contacts) -> Optional[dict]:
+  """``identify`` of a state, as JSON: bubbles at ``positions`` ``[n, 3]``
+  with the ``contacts`` records that carry force between bubbles, in the
+  first :class:`~foam_md.walls.Cylinder` of ``walls``, periodic along its
+  axis with the length of ``box`` (None: free space) along it; None
+  without a cylinder."""
+  cylinders = [w for w in walls if isinstance(w, Cylinder)]
+  if not cylinders:
     return None
-  w = walls[0]
-  cylinder = Cylinder(radius=w['radius'], axis=tuple(w['axis']), center=tuple(w['center']))
-  pairs = contact_pairs(results.get('contacts') or [])
+  cylinder = cylinders[0]
   period = None
-  if results.get('box') is not None:
-    box = np.asarray(results['box'], float)
-    period = float(np.max(np.abs(box @ np.asarray(cylinder.axis))))
-  return identify(results['positions'], pairs, cylinder, period).to_json()
+  if box is not None:
+    period = float(np.max(np.abs(np.asarray(box, float) @ np.asarray(cylinder.axis))))
+  return identify(positions, contact_pairs(contacts), cylinder, period).to_json()
 
 
 def column_scene(n: int, ratio: float, period: float, model=None, positions=None,

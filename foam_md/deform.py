@@ -46,7 +46,6 @@ positions, ``P^T f`` for the real net forces ``f``: convergence
 (at most ``force_tol`` where the reference is shrunk); results report the
 real forces.
 """
-import csv
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -363,22 +362,3 @@ def rearrangements(states: Sequence[State]) -> list:
 
 REARRANGEMENT_KEYS = tuple(contact_changes(None, None))
 STRESS_COLUMNS = [f'stress_{a}{b}' for a in AXES for b in AXES]
-
-
-def write_path(path, points) -> None:
-  """``sweep.csv`` of a strain path: one row per step (``strain``, convergence,
-  energies, pressure, liquid fraction, :func:`path_stress`, the
-  rearrangement since the last step (:func:`contact_changes`; empty on the
-  first) and the 9 stress components ``stress_xx, stress_xy, ...`` row by
-  row; a step without a finite stress has them empty)."""
-  with open(path, 'w', newline='') as handle:
-    out = csv.writer(handle)
-    out.writerow(['strain', 'converged', 'valid', 'steps', 'max_force', 'energy_total',
-                  'energy_contacts', 'energy_external', 'pressure', 'liquid_fraction',
-                  'path_stress', *REARRANGEMENT_KEYS, *STRESS_COLUMNS])
-    for p in points:
-      e, stress = p['energy'], p['stress']
-      out.writerow([p['strain'], p['converged'], p['valid'], p['steps'], p['max_force'],
-                    e['total'], e['contacts'], e['external'], p['pressure'], p['liquid_fraction'],
-                    p['path_stress'], *('' if p[k] is None else p[k] for k in REARRANGEMENT_KEYS),
-                    *(np.ravel(stress) if stress is not None else [''] * 9)])

@@ -13,9 +13,11 @@ states for the analysis (:mod:`foam_md.analysis`).
     report = scene.analyse(result.position)     # an Analysis; .to_json()
 """
 import dataclasses
-from typing import Sequence
+from typing import Annotated, Literal, Optional, Sequence
 
+import msgspec
 import numpy as np
+from msgspec import Meta
 from scipy.spatial import cKDTree
 import jax
 import jax.numpy as jnp
@@ -28,8 +30,43 @@ from foam_md.errors import FoamInputError
 from foam_md.interaction import combine, energy_function
 from foam_md.models import Durian
 from foam_md.neighbors import ALL_PAIRS_MAX, ListKeeper, NeighborPolicy
+from foam_md.schema import Params
 from foam_md.space import make_space
 from foam_md.walls import Boundary, check_box, check_inside
+
+# A compiled chunk holds its history (16 bytes a step) and its recorded frames
+# (foam_md.app.limits.FRAME_BYTES a bubble) in memory: at most CHUNK_MAX steps.
+CHUNK_MAX = 10**6
+
+
+class Equilibrate(Params, kw_only=True):
+  """How :meth:`Scene.equilibrate` runs the minimiser: the first keys of a
+  config's ``[equilibrate]`` table (:class:`foam_md.app.config.Equilibrate`
+  adds the scene's and the run's), so Python and a config pass one struct.
+
+  Attributes:
+    method: ``"fire"``, ``"descent"`` or ``"overdamped"``.
+    force_tol: converged when the largest net force on a free bubble is
+      below it (gamma R0; default the model's ``default_force_tol``).
+    max_steps: step budget; 0 evaluates the start only. chunk: steps per
+      compiled chunk.
+    dt: FIRE initial step / overdamped time step (default the model's
+      ``default_dt``); step: descent factor.
+  """
+  method: Literal['fire', 'descent', 'overdamped'] = 'fire'
+  force_tol: Optional[Annotated[float, Meta(gt=0)]] = None
+  max_steps: Annotated[int, Meta(ge=0)] = 100_000
+  chunk: Annotated[int, Meta(gt=0, le=CHUNK_MAX)] = 500
+  dt: Optional[Annotated[float, Meta(gt=0)]] = None
+  step: Optional[Annotated[float, Meta(gt=0)]] = None
+  where = 'equilibrate'
+
+
+def _settings(settings: Optional[Equilibrate], **given) -> Equilibrate:
+  """``settings`` (default :class:`Equilibrate`'s) with the keywords given (not None)."""
+  changes = {k: v for k, v in given.items() if v is not None}
+  settings = Equilibrate() if settings is None else settings
+  return msgspec.structs.replace(settings, **changes) if changes else settings
 
 
 
@@ -128,6 +165,13 @@ class Scene:
     self._evaluate = jax.jit(self._evaluation)
     self._stress = jax.jit(self._stress_of)
 
+  def replace(self, positions=None, box=None, model=None) -> 'Scene':
+    """This scene with other ``positions``, ``box`` or ``model`` (a new
+    scene: its own compilations), the rest as it is."""
+    return Scene(self.positions if positions is None else positions, self.radii,
+                 self.space.box if box is None else box, self.model if model is None else model,
+                 self.externals, ~self.free, self.uses_neighbor_list, self.skin)
+
   @classmethod
   def from_atoms(cls, atoms, **kwargs):
     """Scene from ASE ``Atoms`` (radii from the per-atom array ``radius``;
@@ -149,11 +193,14 @@ class Scene:
 
   # -- equilibration --------------------------------------------------------
 
-  def equilibrator(self, method='fire', force_tol=None, chunk=500, dt=None, step=None,
-                   record_every=None) -> Equilibrator:
+  def equilibrator(self, method=None, force_tol=None, chunk=None, dt=None, step=None,
+                   record_every=None, settings: Optional[Equilibrate] = None) -> Equilibrator:
     """The compiled :class:`~foam_md.equilibrate.Equilibrator` for these
-    settings (cached: repeated runs and sweeps compile once). ``dt``
+    settings (``settings``, an :class:`Equilibrate`, with the keywords given
+    laid over it; cached: repeated runs and sweeps compile once). ``dt``
     defaults to the model's ``default_dt``."""
+    s = _settings(settings, method=method, force_tol=force_tol, chunk=chunk, dt=dt, step=step)
+    method, force_tol, chunk, dt, step = s.method, s.force_tol, s.chunk, s.dt, s.step
     if dt is None and method in ('fire', 'overdamped'):
       dt = self.model.default_dt
     if force_tol is None:
@@ -176,14 +223,19 @@ class Scene:
     # the minimiser's own list, when it leaves pairs out, is no use to the analysis
     return neighbor if self.parts.minimised_neighbor_fn is self.neighbor_fn else None
 
-  def equilibrate(self, positions=None, method='fire', force_tol=None, max_steps=100_000,
-                  chunk=500, dt=None, step=None, observers: Sequence = (), record_every=None,
-                  progress=None, **energy_kwargs):
-    """Run the minimiser from ``positions`` (default: the scene's) and return
-    its :class:`~foam_md.equilibrate.Result`. ``observers`` see every chunk's
+  def equilibrate(self, positions=None, settings: Optional[Equilibrate] = None, *,
+                  method=None, force_tol=None, max_steps=None, chunk=None, dt=None, step=None,
+                  observers: Sequence = (), record_every=None, progress=None, **energy_kwargs):
+    """Run the minimiser from ``positions`` (default: the scene's) as
+    ``settings`` say (an :class:`Equilibrate`, e.g. a config's
+    ``[equilibrate]``; the keywords given are laid over it) and return its
+    :class:`~foam_md.equilibrate.Result`. ``observers`` see every chunk's
     :class:`~foam_md.observers.Report`; a run of a model with a range of
     validity stops (``stop_reason``) at the end of a chunk that left it."""
-    eq = self.equilibrator(method, force_tol, chunk, dt, step, record_every)
+    s = _settings(settings, method=method, force_tol=force_tol, max_steps=max_steps,
+                  chunk=chunk, dt=dt, step=step)
+    eq = self.equilibrator(record_every=record_every, settings=s)
+    max_steps = s.max_steps
     R = jnp.asarray(self.positions if positions is None else positions)
     if eq not in self._compiled:
       # the run's chunk (which also makes its start) and the evaluation
@@ -201,13 +253,16 @@ class Scene:
     result = eq.run(R, max_steps, observers=observers, progress=progress, **energy_kwargs)
     return dataclasses.replace(result, neighbor=self._analysis_list(result.neighbor))
 
-  def equilibrate_batch(self, positions=None, method='fire', force_tol=None,
-                        max_steps=100_000, chunk=500, dt=None, step=None, **batched_kwargs):
+  def equilibrate_batch(self, positions=None, settings: Optional[Equilibrate] = None, *,
+                        method=None, force_tol=None, max_steps=None, chunk=None, dt=None,
+                        step=None, **batched_kwargs):
     """:meth:`equilibrate` once per value of ``[b]`` arrays of traced
     parameters (e.g. ``r0=[0.5, 0.9]``), all points in one vmapped compiled
     chunk (:meth:`~foam_md.equilibrate.Equilibrator.run_batch`; all pairs
     only). Returns one :class:`~foam_md.equilibrate.Result` per point."""
-    eq = self.equilibrator(method, force_tol, chunk, dt, step)
+    s = _settings(settings, method=method, force_tol=force_tol, max_steps=max_steps,
+                  chunk=chunk, dt=dt, step=step)
+    eq, max_steps = self.equilibrator(settings=s), s.max_steps
     R = jnp.asarray(self.positions if positions is None else positions)
     stop_fn = None
     if self.parts.range_limited:

@@ -8,7 +8,7 @@
 Packings: ``[structure] kind = "random"`` at liquid fraction 0.3 (inside the
 Morse-Witten range), lognormal radii of spread 0.1, seed 0, periodic. Durian
 runs FIRE from the packing; Morse-Witten first relaxes it with Durian springs
-as ``foam-md run`` does (:func:`foam_md.app.runner.start_positions`), then runs
+as ``foam-md run`` does (:func:`foam_md.app.jobs.start_positions`), then runs
 its own FIRE. Each phase reports its steps, the neighbour-list rebuilds inside
 its chunks, the compile time (its first call, which evaluates the start) and
 the run time; a row also gives the structure build, the wall time of the
@@ -114,21 +114,21 @@ def _phases(scene, positions, cfg, spec, dtype, host_rebuild=True) -> tuple:
   pre-relaxation, then the main run) from ``positions``;
   ``host_rebuild=False``: with jax-md's rebuild in the chunks."""
   import numpy as np
-  from foam_md.app import runner
+  from foam_md.app import jobs
   from foam_md.models import Durian
   from foam_md.scene import Scene
   if not host_rebuild:
     scene._neighbor_rebuild = None  # before its first equilibrator: a private switch
   phases = {}
   if scene.parts.range_limited:
-    # the pre-relaxation of runner.start_positions, phase by phase
+    # the pre-relaxation of jobs.start_positions, phase by phase
     durian = Scene(scene.positions, scene.radii, scene.space.box, Durian(), scene.externals,
                    ~scene.free, scene.uses_neighbor_list, scene.skin)
     if not host_rebuild:
       durian._neighbor_rebuild = None
     positions, phases['prerelax'] = _relax(
-        durian, positions, runner.PRERELAX_FORCE_TOL[np.dtype(dtype)],
-        min(cfg.equilibrate.max_steps, runner.PRERELAX_MAX_STEPS))
+        durian, positions, jobs.PRERELAX_FORCE_TOL[np.dtype(dtype)],
+        min(cfg.equilibrate.max_steps, jobs.PRERELAX_MAX_STEPS))
   positions, phases['main'] = _relax(scene, positions, spec['force_tol'],
                                      cfg.equilibrate.max_steps, spec.get('dt'))
   return positions, phases
@@ -142,7 +142,7 @@ def one(spec: dict) -> dict:
   import jax
   jax.config.update('jax_enable_x64', not spec['float32'])
   import numpy as np
-  from foam_md.app import runner
+  from foam_md.app import jobs
   if spec.get('capacity_multiplier'):
     _set_capacity_multiplier(spec['capacity_multiplier'])
   from foam_md.models import Durian, MorseWitten
@@ -152,7 +152,7 @@ def one(spec: dict) -> dict:
   cfg = foam_config(model, spec['n'], force_tol=force_tol, float32=spec['float32'],
                     skin=spec['skin'], max_steps=spec['max_steps'])
   t = time.perf_counter()
-  scene = runner.build_scene(cfg)
+  scene = jobs.build_scene(cfg)
   row = dict(spec, device=jax.devices()[0].platform, structure_s=time.perf_counter() - t,
              neighbor_list=scene.uses_neighbor_list, force_tol=force_tol,
              host_rebuild=scene._neighbor_rebuild is not None)
@@ -162,7 +162,7 @@ def one(spec: dict) -> dict:
   if spec.get('compare_rebuild'):
     # both variants alternated on the same packing: the host's (above, first)
     # and jax-md's rebuild inside the chunks, each on a scene of its own
-    jaxmd = runner.build_scene(cfg)
+    jaxmd = jobs.build_scene(cfg)
     runs = {'host': [phases], 'jax-md': []}
     for repeat in range(spec['compare_rebuild']):
       runs['jax-md'].append(_phases(jaxmd, jaxmd.positions, cfg, spec, dtype, False)[1])
@@ -192,11 +192,11 @@ def evaluate_in_float64(spec: dict) -> dict:
   import jax
   jax.config.update('jax_enable_x64', True)
   import numpy as np
-  from foam_md.app import runner
+  from foam_md.app import jobs
   from foam_md.models import Durian, MorseWitten
   model = {'durian': Durian, 'morse_witten': MorseWitten}[spec['model']]()
   cfg = foam_config(model, spec['n'], skin=spec['skin'])
-  scene = runner.build_scene(cfg)
+  scene = jobs.build_scene(cfg)
   evaluation = scene.evaluate(np.load(spec['save']).astype(np.float64))
   return dict(energy=float(evaluation.contact_energy + evaluation.external_energy),
               max_force=float(np.linalg.norm(evaluation.forces, axis=1).max()))

@@ -63,10 +63,10 @@ class Converged(Exception):
 
 
 def packing(n, seed):
-  from foam_md.app import runner
+  from foam_md.app import jobs
   from foam_md.models import Durian
   from bench_equilibrium import foam_config
-  return runner.build_scene(foam_config(Durian(), n, seed))
+  return jobs.build_scene(foam_config(Durian(), n, seed))
 
 
 def run_fire(scene, budget, counter):

@@ -3,7 +3,7 @@
 A random polydisperse foam (``--n`` bubbles, polydispersity 0.1, liquid
 fraction ``--liquid-fraction``) is relaxed as a run does it: Durian from the
 random start; Morse-Witten from the Durian pre-relaxation of
-``foam_md.app.runner.start_positions`` (its time is listed apart). Both relax
+``foam_md.app.jobs.start_positions`` (its time is listed apart). Both relax
 to the model's default force tolerance (``Scene.equilibrate``), then their
 moduli are computed (``foam_md.mechanics.moduli``). Each step runs
 ``--repeat`` times: the first call compiles, the later ones reuse the
@@ -23,7 +23,7 @@ jax.config.update('jax_enable_x64', True)
 
 from foam_md import bubbles, mechanics, precision, structures
 from foam_md.models import Durian, MorseWitten
-from foam_md.app.runner import PRERELAX_FORCE_TOL, PRERELAX_MAX_STEPS
+from foam_md.app.jobs import PRERELAX_FORCE_TOL, PRERELAX_MAX_STEPS
 from foam_md.scene import Scene
 
 MODELS = {'durian': Durian, 'morse_witten': MorseWitten}

@@ -154,7 +154,7 @@ def test_a_start_list_too_small_is_reallocated(packing_scenes):
 
 
 def test_morse_witten_runs_as_with_jax_mds_rebuild():
-  # from a Durian-relaxed packing (as runner.start_positions), with a small
+  # from a Durian-relaxed packing (as jobs.start_positions), with a small
   # skin for rebuilds in few steps and every solve to tol, so that the warm
   # starts (matching contacts by their index in the list: another order after
   # jax-md's rebuild) leave no trace; 120 bubbles: a box wide enough for a

@@ -20,7 +20,8 @@ from foam_md.equilibrate import MAX_REGROWTHS, STOP_REASONS, Equilibrator, LEFT_
 from foam_md.external import HarmonicCage
 from foam_md.interaction import Interaction
 from foam_md.models import Durian, MorseWitten
-from foam_md.app.runner import run_config, start_positions
+from foam_md.app.jobs import start_positions
+from foam_md.app.runner import run_config
 from foam_md.scene import Scene
 
 PAIR = """

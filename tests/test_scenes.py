@@ -14,7 +14,8 @@ import pytest
 from foam_md import analytic
 
 from foam_md.app import config
-from foam_md.app.runner import build_scene, run_config
+from foam_md.app.jobs import build_scene
+from foam_md.app.runner import run_config
 
 CONFIGS = Path(__file__).resolve().parent.parent / 'configs'
 PI = np.pi

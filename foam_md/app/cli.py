@@ -8,14 +8,14 @@ nothing is written; 130 (SIGINT) or 143 (SIGTERM), 128 + the signal's number
 as a shell reports it, for a run stopped by a signal, which still writes
 ``results.json`` (``interrupted``: true) and ``history.csv`` for what it
 did (:class:`foam_md.app.runner.Interrupt`); a second signal, or one before the
-run starts, ends it with one line and writes nothing more. ``run`` switches the whole process to float64 (unless the
-config asks for float32) and on to a persistent compilation cache
-(:func:`use_float64`, :func:`enable_compilation_cache`). Heavy modules are
+run starts, ends it with one line and writes nothing more. ``run`` switches
+the whole process to float64 (unless the config asks for float32) and on to
+a persistent compilation cache (:mod:`foam_md.app.process`). Heavy modules are
 imported only by the command that needs them, so ``foam-md --help`` is
 instant.
 """
 import argparse
-import os
+import functools
 import signal
 import sys
 import time
@@ -25,21 +25,19 @@ from foam_md.errors import FoamInputError
 
 
 def _run(args):
-  from foam_md.app import config
+  from foam_md.app import config, process
   cfg = config.load(args.config)
-  use_float64(not cfg.equilibrate.float32)
-  enable_compilation_cache()
-  from foam_md.app.runner import run_config
+  process.use_float64(not cfg.equilibrate.float32)
+  process.enable_compilation_cache()
+  from foam_md.app import runner, tasks
   out = Path(args.out) if args.out else Path('runs') / Path(args.config).stem
   log = (lambda line: None) if args.quiet else print
-  if args.workers is None and args.scheduler is None:
-    results = run_config(cfg, out, overwrite=args.force, log=log, config_path=args.config)
-  else:
-    from foam_md.app import tasks
-    tasks.check(cfg)  # before a cluster starts
-    with tasks.connect(args.workers, args.scheduler) as client:
-      results = run_config(cfg, out, overwrite=args.force, log=log, config_path=args.config,
-                           client=client, compilation_cache=True)
+  connect = None
+  if args.workers is not None or args.scheduler is not None:
+    # the cluster starts once the config is checked
+    connect = functools.partial(tasks.connect, args.workers, args.scheduler)
+  results = runner.run_config(cfg, out, overwrite=args.force, log=log, config_path=args.config,
+                              connect=connect, compilation_cache=connect is not None)
   if results['interrupted']:  # the one line of an interruption, as of an error: on stderr
     print(f'foam-md: {results["stop_reason"]}: stopped after {results["steps"]} steps, wrote '
           f'{out}/results.json, history.csv', file=sys.stderr)
@@ -60,37 +58,6 @@ def exit_status(cfg, results: dict) -> int:
     return 128 + signal.Signals[results['signal']].value
   done = results['converged'] or cfg.equilibrate.max_steps == 0
   return 0 if done and results['valid'] else 1
-
-
-def use_float64(enable: bool) -> None:
-  """Make float64 JAX's default float type for this whole process
-  (``jax_enable_x64``), or float32 with ``enable=False``.
-
-  Accuracy runs need float64 (the Morse-Witten solve resolves 1e-12 in it,
-  about 1e-5 in float32), and a config asks for float32 by
-  ``[equilibrate] float32``. The switch is process-wide and must come before
-  any JAX array exists, so the command sets it right after reading the config
-  and before the runner builds anything; Python users set it themselves.
-  """
-  import jax
-  jax.config.update('jax_enable_x64', enable)
-
-
-def enable_compilation_cache() -> None:
-  """Keep compiled XLA programs on disk for this whole process, JAX's
-  persistent compilation cache, so that repeating a scene of the same shape
-  skips most compile time (seconds per program on a small CPU).
-
-  The cache lives in ``~/.cache/foam_md/jax``; ``FOAM_MD_CACHE=DIR`` moves it
-  and ``FOAM_MD_CACHE=off`` leaves JAX's setting alone. Programs compiling in
-  under 0.2 s are not stored (reading them back costs about as much).
-  """
-  where = os.environ.get('FOAM_MD_CACHE', str(Path.home() / '.cache' / 'foam_md' / 'jax'))
-  if where.lower() in ('off', '0', 'no', ''):
-    return
-  import jax
-  jax.config.update('jax_compilation_cache_dir', where)
-  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.2)
 
 
 def _render(args):

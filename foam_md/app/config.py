@@ -28,7 +28,7 @@ import msgspec.toml
 import numpy as np
 from msgspec import Meta
 
-from foam_md import barostat, bubbles, deform, structures
+from foam_md import barostat, bubbles, deform, scene, structures
 
 from foam_md.app import limits
 
@@ -278,17 +278,13 @@ StructureKind = Union[Positions, FccCluster, HcpCluster, FccCrystal, HcpCrystal,
 
 # -- [equilibrate], [sweep], [output] ------------------------------------------
 
-class Equilibrate(Params, kw_only=True):
-  """How the minimiser runs (see :meth:`foam_md.scene.Scene.equilibrate`).
+class Equilibrate(scene.Equilibrate, kw_only=True):
+  """How the minimiser runs: :class:`foam_md.scene.Equilibrate`'s keys
+  (``method``, ``force_tol``, ``max_steps``, ``chunk``, ``dt``, ``step``;
+  the struct :meth:`foam_md.scene.Scene.equilibrate` takes), and the scene's
+  and the run's.
 
   Attributes:
-    method: ``"fire"``, ``"descent"`` or ``"overdamped"``.
-    force_tol: converged when the largest net force on a free bubble is
-      below it (gamma R0; default ``foam_md.precision.force_tol``).
-    max_steps: step budget; 0 evaluates the start only. chunk: steps per
-      compiled chunk.
-    dt: FIRE initial step / overdamped time step (default the model's
-      ``default_dt``); step: descent factor.
     neighbor_list: true, false or ``"auto"``; skin: its skin (R0).
     float32: run in single precision.
     prerelax: relax with Durian springs before a Morse-Witten run (``"auto"``:
@@ -298,12 +294,6 @@ class Equilibrate(Params, kw_only=True):
       pressure_axis: scale only that box length, to the axial stress
       ``pressure``; pressure_tol: relative tolerance on the pressure.
   """
-  method: Literal['fire', 'descent', 'overdamped'] = 'fire'
-  force_tol: Optional[Positive] = None
-  max_steps: Annotated[int, Meta(ge=0)] = 100_000
-  chunk: Annotated[int, Meta(gt=0, le=limits.CHUNK_MAX)] = 500
-  dt: Optional[Positive] = None
-  step: Optional[Positive] = None
   neighbor_list: Auto = 'auto'
   skin: Positive = 0.2
   float32: bool = False

@@ -34,9 +34,8 @@ MAX_BUBBLES = 10**7
 CELL_BYTES = 64
 PAIR_BYTES = 64  # all pairs: [n, n] displacements, distances and masks
 MEMORY_MAX = 256 * 2**30
-# A compiled chunk holds its history (16 bytes a step) and its recorded frames
-# (FRAME_BYTES a bubble: position, force) in memory: at most CHUNK_MAX steps.
-CHUNK_MAX = 10**6
+# A compiled chunk's recorded frames take FRAME_BYTES a bubble (position,
+# force); foam_md.scene.CHUNK_MAX bounds its steps.
 FRAME_BYTES = 56
 
 

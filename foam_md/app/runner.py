@@ -1,12 +1,14 @@
-"""Run a scene described by a config (see :mod:`foam_md.app.config`).
+"""Run a config (see :mod:`foam_md.app.config`): one driver for every mode.
 
-:func:`run_config` builds the structure and the :class:`~foam_md.scene.Scene`
-and hands over to :func:`run_single` (one equilibration, its trajectory
-written as it goes) or :func:`run_sweep` (one equilibration per value of a
-``[sweep]``, reusing one compilation for an ``r0`` sweep, or all ``r0``
-points as one batch), then writes the history and ``results.json`` and
-returns the results dict. Timings of each phase (structure, compile and run,
-output) are recorded in ``results.json``.
+:func:`run_config` picks the config's :class:`~foam_md.app.jobs.Job` (the
+first of :data:`JOBS` that wants it), lets it check everything and build
+its scenes before the run directory is touched, then drives one loop over
+the states it yields: every state gets the same :data:`COMPUTES` (the
+analysis, ``structure_order``, ``column_structure``, ``moduli``), a
+trajectory frame from the run's one writer and a summary line. The job
+assembles the run-level keys and its tables; the driver writes
+``history.csv`` and ``results.json`` (with the config, the interruption and
+the timings of each phase: structure, compile and run, moduli, output).
 
 A SIGINT or SIGTERM during a run (:class:`Interrupt`) stops it at the end of
 the chunk in progress (or of the compile in progress: the first chunk end or
@@ -15,31 +17,26 @@ step 0 after it), like any observer's stop: the state reached is analysed and
 "interrupted by SIGINT") and ``history.csv`` are written for what was done. A
 second signal aborts at once (``KeyboardInterrupt``), writing nothing more.
 """
+import contextlib
 import signal
 import threading
 import time
 from pathlib import Path
 from typing import Callable, Optional
 
-import msgspec
 import numpy as np
 
-from foam_md import barostat, bubbles, columnar, deform, mechanics, order, precision
-
-from foam_md.io import outputs
-from foam_md.app.config import Config, File, Random, Sweep
+from foam_md import columnar, mechanics, order
+from foam_md.app import tasks
+from foam_md.app.config import Config
+from foam_md.app.jobs import (Batch, Point, Pressure, Run, SerialSweep, Single, StrainPath,
+                              minimiser_keys)
 from foam_md.errors import FoamInputError
-from foam_md.app.limits import check_size
-from foam_md.equilibrate import Result
+from foam_md.io import outputs
 from foam_md.observers import Observer
-from foam_md.models import Durian
-from foam_md.scene import Scene
 
-# A pre-relaxation only has to bring a random start within the Morse-Witten
-# range, not to converge: 100 (float64) and 10 (float32) times the force
-# tolerances of foam_md.precision, and at most this many steps
-PRERELAX_FORCE_TOL = {np.dtype(np.float64): 1e-8, np.dtype(np.float32): 1e-4}
-PRERELAX_MAX_STEPS = 20_000
+# the modes, the first that wants a config runs it (a [flow] job goes first)
+JOBS = (StrainPath, Pressure, tasks.DaskSweep, Batch, SerialSweep, Single)
 
 
 class Interrupt:
@@ -80,265 +77,77 @@ class Interrupt:
     return Observer(lambda report: self.reason)
 
 
-def build_scene(cfg: Config, liquid_fraction: Optional[float] = None,
-                base: Optional[Path] = None) -> Scene:
-  """The :class:`Scene` of a config: its structure (at ``liquid_fraction``,
-  a sweep point, when given; a relative structure file is read from
-  ``base``), model and external terms as they are."""
-  atoms = cfg.structure.build(liquid_fraction, base)
-  if isinstance(cfg.structure, File):  # its size is known only now
-    check_size(cfg, len(atoms), atoms.cell.lengths() if atoms.pbc.any() else None,
-               'structure.path')
-  if cfg.deform.gradient is not None:
-    atoms = deform.deformed(atoms, cfg.deform.gradient)
-    if atoms.pbc.any():
-      deform.check_box_width(np.asarray(atoms.cell), cfg.model.interaction_range(
-          bubbles.to_arrays(atoms)[1]), 'deform.gradient')
-  eq = cfg.equilibrate
-  fixed = {} if cfg.structure.fixed is None else {'fixed': cfg.structure.fixed}
-  return Scene.from_atoms(atoms, model=cfg.model, externals=cfg.external,
-                          neighbor_list=eq.neighbor_list, skin=eq.skin, **fixed)
+# -- the per-state computes: compute(point, row) adds its keys to the row ------
+
+def state_keys(point: Point, row: dict) -> None:
+  """The minimiser's keys and the analysis (for a deformed state the real
+  positions, largest force, box and deformation gradient)."""
+  row.update(minimiser_keys(point.result))
+  row.update(point.state.to_json() if point.state is not None else point.analysis.to_json())
 
 
-def start_positions(scene: Scene, cfg: Config, log: Callable = print,
-                    interrupt: Optional[Interrupt] = None) -> np.ndarray:
-  """Where a run of ``scene`` starts: its positions, relaxed first with Durian
-  springs where the model has a range of validity and the start may lie far
-  outside it (random packings overlap deeply; the Morse-Witten contact
-  equations have no solution there). ``prerelax = "auto"`` does it for
-  random packings. ``scene`` is not changed; ``interrupt`` stops the
-  pre-relaxation too."""
-  wanted = cfg.equilibrate.prerelax
-  if wanted == 'auto':
-    wanted = isinstance(cfg.structure, Random)
-  if not wanted or not scene.parts.range_limited:
-    return scene.positions
-  durian = Scene(scene.positions, scene.radii, scene.space.box, Durian(), scene.externals,
-                 ~scene.free, scene.uses_neighbor_list, scene.skin)
-  result = durian.equilibrate(
-      force_tol=PRERELAX_FORCE_TOL[np.dtype(precision.default_dtype())],
-      max_steps=min(cfg.equilibrate.max_steps, PRERELAX_MAX_STEPS),
-      observers=[interrupt.observer()] if interrupt else ())
-  log(f'pre-relaxed with Durian springs: {result.steps} steps, max force {result.max_force:.2e}')
-  return np.asarray(result.position)
+def structure_order(point: Point, row: dict) -> None:
+  """``structure_order`` (:func:`foam_md.order.structure_order`)."""
+  row['structure_order'] = order.structure_order(point.positions, point.box, row['contacts'])
 
 
-def _settings(cfg: Config) -> dict:
-  """The minimiser's arguments of ``[equilibrate]`` (without a ``force_tol``
-  the model's ``default_force_tol``, which the scene applies)."""
-  eq = cfg.equilibrate
-  return dict(method=eq.method, force_tol=eq.force_tol, max_steps=eq.max_steps, chunk=eq.chunk,
-              dt=eq.dt, step=eq.step)
+def column_structure(point: Point, row: dict) -> None:
+  """``column_structure`` where the scene has a cylinder (:mod:`foam_md.columnar`)."""
+  structure = columnar.state_structure(point.positions, point.box, point.scene.walls,
+                                       row['contacts'])
+  if structure is not None:
+    row['column_structure'] = structure
 
 
-def _result_keys(result: Result) -> dict:
-  """The minimiser's part of a state's ``results.json`` keys."""
-  return dict(converged=result.converged, steps=result.steps, max_force=result.max_force,
-              stop_reason=result.stop_reason, positions=np.asarray(result.position).tolist(),
-              neighbor_reallocations=result.reallocations, neighbor_rebuilds=result.rebuilds)
+class Moduli:
+  """``moduli`` of the state on its own scene (:func:`foam_md.mechanics.moduli`;
+  a deformed state gets a scene of its own box, one compilation more), or
+  ``moduli_error`` where the state reached has none; ``timings`` adds up
+  the time they take. Not after an interrupt."""
 
+  def __init__(self, interrupt: Interrupt, timings: dict, log: Callable):
+    self.interrupt, self.timings, self.log = interrupt, timings, log
 
-def _point(scene: Scene, result: Result, structure_order: bool, **energy_kwargs) -> dict:
-  """The per-state part of ``results.json`` for the end of a run (with
-  ``structure_order``, that of :func:`foam_md.order.structure_order`)."""
-  point = scene.analyse(result.position, result.neighbor, **energy_kwargs).to_json()
-  point.update(_result_keys(result))
-  if structure_order:
-    point['structure_order'] = order.structure_order(result.position, scene.space.box,
-                                                     point['contacts'])
-  return point
-
-
-def _trajectory(cfg: Config, out: Path, scene: Scene):
-  """The trajectory writer of a run, or None where ``[output]`` wants none."""
-  name = cfg.output.trajectory_file
-  return None if name is None else outputs.TrajectoryWriter(out / name, scene.to_atoms())
-
-
-def run_single(cfg: Config, out: Path, scene: Scene, log: Callable = print,
-               interrupt: Optional[Interrupt] = None):
-  """Equilibrate ``scene`` once, writing every recorded frame (each
-  ``frame_every`` steps, and each chunk's end) to the trajectory as the run
-  goes; ``interrupt`` stops it at a chunk end. Returns ``(results, history,
-  timings)``."""
-  writer = _trajectory(cfg, out, scene)
-  observers = []
-  if writer is not None:
-    observers.append(Observer(lambda report: writer.write_frames(report.frames)))
-  if interrupt is not None:
-    observers.append(interrupt.observer())
-  positions = start_positions(scene, cfg, log, interrupt)
-  t = time.perf_counter()
-  result = scene.equilibrate(positions, **_settings(cfg), observers=observers,
-                             record_every=cfg.output.frame_every if writer else None)
-  if writer is not None:
-    writer.close()
-  timings = {'first_run_with_compile': time.perf_counter() - t}
-  results = columnar.annotate({**scene.describe(), **_point(scene, result, cfg.output.structure_order)})
-  log(summary_line(results, evaluated=cfg.equilibrate.max_steps == 0))
-  return results, result.history, timings
-
-
-def _sweep_runs(cfg: Config, scene: Scene, base: Optional[Path], log: Callable,
-                interrupt: Optional[Interrupt]):
-  """``(scene, value, energy kwargs, result)`` for each point of the sweep, in
-  order; a liquid-fraction sweep builds a scene per point. ``interrupt``
-  stops the point in progress at a chunk end and skips the rest (a batch
-  runs to its end: it has no chunk ends to stop at)."""
-  parameter, values = cfg.sweep.parameter, cfg.sweep.values
-  observers = [interrupt.observer()] if interrupt else []
-  positions = start_positions(scene, cfg, log, interrupt)
-  if cfg.sweep.batch:
-    results = scene.equilibrate_batch(positions, **_settings(cfg), r0=np.asarray(values, float))
-    yield from ((scene, v, {'r0': v}, r) for v, r in zip(values, results))
-    return
-  for index, value in enumerate(values):
-    if index > 0 and interrupt is not None and interrupt.reason:
+  def __call__(self, point: Point, row: dict) -> None:
+    if self.interrupt.signal is not None:
       return
-    if parameter in Sweep.STRUCTURE_PARAMETERS and index > 0:
-      scene = build_scene(cfg.point(index), base=base)
-      positions = start_positions(scene, cfg, log, interrupt)
-    kwargs = {'r0': value} if parameter == 'r0' else {}
-    yield scene, value, kwargs, scene.equilibrate(positions, **_settings(cfg),
-                                                  observers=observers, **kwargs)
+    t = time.perf_counter()
+    scene = point.scene
+    if not np.array_equal(np.asarray(point.box), scene.space.box):
+      scene = scene.replace(positions=point.positions, box=point.box)
+    try:
+      row['moduli'] = mechanics.moduli(scene, np.asarray(point.positions, float)).to_json()
+    except FoamInputError as error:  # the state reached (not relaxed, invalid) has none
+      row.update(moduli=None, moduli_error=str(error))
+      self.log(f'no moduli: {error}')
+    self.timings['moduli'] = self.timings.get('moduli', 0.) + time.perf_counter() - t
 
 
-SWEEP_KEYS = ('converged', 'valid', 'steps', 'max_force', 'energy', 'positions', 'pressure',
-              'validity_reason')
+def computes(cfg: Config, interrupt: Interrupt, timings: dict, log: Callable) -> list:
+  """The computes a config asks for, in order: :data:`COMPUTES` always, then
+  ``structure_order`` and ``moduli`` where ``[output]`` and ``[analysis]``
+  want them."""
+  return [*COMPUTES, *([structure_order] if cfg.output.structure_order else []),
+          *([Moduli(interrupt, timings, log)] if cfg.analysis.moduli else [])]
 
 
-def run_sweep(cfg: Config, out: Path, scene: Scene, log: Callable = print,
-              base: Optional[Path] = None, interrupt: Optional[Interrupt] = None):
-  """Equilibrate once per value of the ``[sweep]`` (``scene`` is that of the
-  first value), writing one trajectory frame per point and ``sweep.csv``.
-  Returns ``(results, history of the last point, timings)``."""
-  parameter = cfg.sweep.parameter
-  writer = _trajectory(cfg, out, scene)
-  points, timings, t = [], {}, time.perf_counter()
-  for scene, value, kwargs, result in _sweep_runs(cfg, scene, base, log, interrupt):
-    timings.setdefault('first_run_with_compile', time.perf_counter() - t)
-    point = {**_point(scene, result, cfg.output.structure_order, **kwargs), parameter: value}
-    if writer is not None:
-      writer.template = scene.to_atoms()
-      writer.write(result.steps, result.position, scene.forces(result.position, **kwargs),
-                   result.energy)
-    points.append(point)
-    log(summary_line({**scene.describe(), **point}, parameter,
-                     evaluated=cfg.equilibrate.max_steps == 0))
-  if writer is not None:
-    writer.close()
-  outputs.write_sweep(out / 'sweep.csv', parameter, points)
-  results = {**scene.describe(), **points[-1],
-             'sweep': [{k: p[k] for k in (parameter, *SWEEP_KEYS)} for p in points],
-             'converged': all(p['converged'] for p in points),
-             'valid': all(p['valid'] for p in points)}
-  return results, result.history, timings
+COMPUTES = (state_keys, column_structure)
 
 
-def _moduli(scene: Scene, positions, box) -> dict:
-  """``results.json["moduli"]`` of a relaxed state at real ``positions`` in
-  ``box`` (:func:`foam_md.mechanics.moduli`; a deformed state gets a scene of
-  its own box, one compilation more)."""
-  if not np.array_equal(np.asarray(box), scene.space.box):
-    scene = Scene(positions, scene.radii, box, scene.model, scene.externals, ~scene.free,
-                  scene.uses_neighbor_list, scene.skin)
-  return mechanics.moduli(scene, np.asarray(positions, float)).to_json()
+# -- the driver ----------------------------------------------------------------
 
-
-def _frame(writer, scene: Scene, state) -> None:
-  """Write a deformed :class:`~foam_md.deform.State` as a trajectory frame (in its own box)."""
-  writer.template = bubbles.from_arrays(state.positions, scene.radii, state.box, fixed=~scene.free)
-  writer.write(state.result.steps, state.positions, state.forces, state.analysis.energy['total'])
-
-
-def run_pressure(cfg: Config, out: Path, scene: Scene, log: Callable = print,
-                 interrupt: Optional[Interrupt] = None):
-  """Relax the box and the bubbles to ``[equilibrate] pressure``
-  (:func:`foam_md.barostat.relax_at_pressure`), writing the end state as the
-  trajectory's frame. Returns ``(results, history of the last relaxation, timings)``."""
-  eq = cfg.equilibrate
-  positions = start_positions(scene, cfg, log, interrupt)
-  t = time.perf_counter()
-  outcome = barostat.relax_at_pressure(
-      scene, positions, pressure=eq.pressure,
-      axis=None if eq.pressure_axis is None else 'xyz'.index(eq.pressure_axis),
-      pressure_tol=eq.pressure_tol, stop=interrupt and (lambda: interrupt.reason),
-      observers=[interrupt.observer()] if interrupt else [], **_settings(cfg))
-  timings = {'first_run_with_compile': time.perf_counter() - t}
-  state = outcome.state
-  writer = _trajectory(cfg, out, scene)
-  if writer is not None:
-    _frame(writer, scene, state)
-    writer.close()
-  results = columnar.annotate({**scene.describe(), **_result_keys(state.result), **outcome.to_json()})
-  if cfg.output.structure_order:
-    results['structure_order'] = order.structure_order(state.positions, state.box,
-                                                       results['contacts'])
-  log(summary_line(results) + f'; pressure {outcome.reached:.10g} (target {outcome.target:.10g}) '
-      f'at liquid fraction {results["liquid_fraction"]:.10g} after {outcome.relaxations} '
-      'relaxations of the box')
-  return results, state.result.history, timings
-
-
-PATH_KEYS = ('strain', 'stress', 'path_stress', 'energy', 'converged', 'valid', 'validity_reason', 'steps',
-             'max_force', 'pressure', 'liquid_fraction', 'box', 'positions', *deform.REARRANGEMENT_KEYS)
-
-
-def run_path(cfg: Config, out: Path, scene: Scene, body: deform.Deformable,
-             log: Callable = print, interrupt: Optional[Interrupt] = None):
-  """The quasi-static strain path of ``[deform]`` (:mod:`foam_md.deform`): one
-  relaxation per amplitude, each from the last, on one compiled program,
-  stopping after a state that is not valid (the next would start from it);
-  a trajectory frame per step and ``sweep.csv``. Returns ``(results,
-  history of the last step, timings)``; ``body``: :func:`path_body`."""
-  body.start(start_positions(scene, cfg, log, interrupt))
-  if interrupt is not None:
-    body.settings['observers'] = [interrupt.observer()]
-  writer = _trajectory(cfg, out, scene)
-  points, timings, t, state = [], {}, time.perf_counter(), None
-  for amplitude, F in zip(cfg.deform.amplitudes, cfg.deform.path()):
-    if points and interrupt is not None and interrupt.reason:
-      break
-    before, state = state, body.relax(F)
-    timings.setdefault('first_run_with_compile', time.perf_counter() - t)
-    point = {**_result_keys(state.result), **state.to_json(), 'strain': amplitude,
-             **deform.contact_changes(before, state)}
-    point['path_stress'] = None if point['stress'] is None else deform.path_stress(
-        point['stress'], cfg.deform.mode, amplitude, cfg.deform.plane, cfg.deform.axis)
-    points.append(point)
-    if writer is not None:
-      _frame(writer, scene, state)
-    log(summary_line({**scene.describe(), **point}, 'strain',
-                     evaluated=cfg.equilibrate.max_steps == 0))
-    if not point['valid']:
-      break
-  if writer is not None:
-    writer.close()
-  deform.write_path(out / 'sweep.csv', points)
-  if cfg.output.structure_order:
-    # results.json holds the last state's (the sweep's rows do not carry it)
-    points[-1]['structure_order'] = order.structure_order(state.positions, state.box,
-                                                          points[-1]['contacts'])
-  results = {**scene.describe(), **points[-1],
-             'sweep': [{k: p[k] for k in PATH_KEYS} for p in points],
-             'converged': all(p['converged'] for p in points),
-             'valid': all(p['valid'] for p in points)}
-  return results, state.result.history, timings
-
-
-def path_body(cfg: Config, scene: Scene) -> deform.Deformable:
-  """The :class:`~foam_md.deform.Deformable` of a strain path, every step checked."""
-  if not scene.space.periodic:
-    raise FoamInputError('deform.mode: a strain path needs a periodic box (free space has none)')
-  path = cfg.deform.path()
-  body = deform.Deformable(scene, gradients=path, **_settings(cfg))
-  for amplitude, F in zip(cfg.deform.amplitudes, path):
-    body.check(F, f'deform.amplitudes: at {amplitude:g}')
-  return body
+def select(cfg: Config, base: Optional[Path] = None, log: Callable = print, dask: bool = False,
+           **dask_options):
+  """The config's job (the first of :data:`JOBS` that wants it), not yet checked."""
+  job = next(J for J in JOBS if J.wanted(cfg, dask))
+  if job is tasks.DaskSweep:
+    return job(cfg, base, log, run_config=run_config, **dask_options)
+  return job(cfg, base, log)
 
 
 def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = print,
-               config_path=None, client=None, compilation_cache: bool = False) -> dict:
+               config_path=None, client=None, compilation_cache: bool = False,
+               connect: Optional[Callable] = None) -> dict:
   """Run a config, writing into ``out_dir``; returns the results.
 
   Args:
@@ -349,62 +158,66 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
       its folder, and ``results.json`` records it.
     client: a ``distributed.Client``: the sweep's points run as its tasks
       (:mod:`foam_md.app.tasks`; resumable) instead of one after another here.
+    connect: instead of ``client``, a context manager factory giving one
+      (:func:`foam_md.app.tasks.connect`), entered once the config is checked.
     compilation_cache: the tasks' processes use the persistent compilation
-      cache (:func:`foam_md.app.cli.enable_compilation_cache`).
+      cache (:func:`foam_md.app.process.enable_compilation_cache`).
   """
-  if client is not None:
-    from foam_md.app import tasks
-    tasks.check(cfg)
   t = time.perf_counter()
   base = Path(config_path).parent if config_path is not None else None
-  sweep = cfg.sweep
-  # the scene is built before the run directory is touched: bad input changes nothing
-  scene = build_scene(cfg.point(0) if sweep.parameter else cfg, base=base)
-  body = path_body(cfg, scene) if cfg.deform.mode is not None else None
-  if cfg.equilibrate.pressure is not None and not scene.space.periodic:
-    raise FoamInputError('equilibrate.pressure: needs a periodic box (free space has no volume)')
-  if cfg.analysis.moduli:
-    mechanics.check_scene(scene)  # the scene's own refusals, before anything runs
+  dask = client is not None or connect is not None
+  job = select(cfg, base, log, dask, config_path=config_path,
+               compilation_cache=compilation_cache)
+  job.check()  # every refusal: bad input changes nothing
   timings = {'structure': time.perf_counter() - t}
-  out = outputs.prepare_run_dir(out_dir, overwrite, files=[cfg.output.trajectory_file])
-  # the handlers stay until results.json is written: a signal never cuts an output
-  with Interrupt() as interrupt:
-    if body is not None:
-      results, history, run_timings = run_path(cfg, out, scene, body, log, interrupt)
-    elif cfg.equilibrate.pressure is not None:
-      results, history, run_timings = run_pressure(cfg, out, scene, log, interrupt)
-    elif sweep.parameter is None:
-      results, history, run_timings = run_single(cfg, out, scene, log, interrupt)
-    elif client is not None:
-      from foam_md.app import tasks
-      results, history, run_timings = tasks.run_sweep(cfg, out, client, log, config_path,
-                                                      interrupt, compilation_cache)
-    else:
-      results, history, run_timings = run_sweep(cfg, out, scene, log, base, interrupt)
-    if cfg.deform.gradient is not None:  # the structure was built deformed by it
-      F = np.asarray(results.get('deformation_gradient', np.eye(3)))
-      results['deformation_gradient'] = (F @ np.asarray(cfg.deform.gradient)).tolist()
-    if cfg.analysis.moduli and interrupt.signal is None:
-      t_moduli = time.perf_counter()
-      try:
-        results['moduli'] = _moduli(scene, results['positions'], results['box'])
-      except FoamInputError as error:  # the state reached (not relaxed, invalid) has none
-        results.update(moduli=None, moduli_error=str(error))
-        log(f'no moduli: {error}')
-      run_timings['moduli'] = time.perf_counter() - t_moduli
-    results.update(interrupted=interrupt.signal is not None,
-                   signal=interrupt.signal and interrupt.signal.name)
-    if interrupt.signal is not None:
-      results['stop_reason'] = interrupt.reason
-    t_out = time.perf_counter()
-    outputs.write_history(out / 'history.csv', history)
-    results.update(method=cfg.equilibrate.method, config=msgspec.to_builtins(cfg),
-                   config_path=None if config_path is None else str(config_path))
-    timings.update(run_timings, total_in_run=time.perf_counter() - t,
-                   output=time.perf_counter() - t_out)
-    results['timings'] = timings
-    outputs.write_json(out / 'results.json', results)
+  with connect() if connect is not None else contextlib.nullcontext(client) as client:
+    job.client = client
+    out = outputs.prepare_run_dir(out_dir, overwrite, files=[cfg.output.trajectory_file])
+    # the handlers stay until results.json is written: a signal never cuts an output
+    with Interrupt() as interrupt:
+      with outputs.trajectory(out, cfg.output.trajectory_file) as writer:
+        run = Run(out, writer, [interrupt.observer()], lambda: interrupt.reason, log,
+                  cfg.output.frame_every)
+        results, history = _drive(job, run, computes(cfg, interrupt, timings, log), timings)
+      _finish(cfg, out, results, history, interrupt, config_path, timings, t)
   return results
+
+
+def _drive(job, run: Run, computes: list, timings: dict):
+  """The one loop: each state the job yields gets the computes, its frame and
+  its summary line; returns the job's ``(results, history)``."""
+  t, points, rows = time.perf_counter(), [], []
+  evaluated = job.cfg.equilibrate.max_steps == 0
+  for point in job.states(run):
+    timings.setdefault('first_run_with_compile', time.perf_counter() - t)
+    row = point.row(computes)
+    if run.writer is not None and not point.framed:
+      point.write_frame(run.writer)
+    points.append(point)
+    rows.append(row)
+    run.log(summary_line({**point.describe(), **row}, job.label, evaluated) + job.note(row))
+  timings['run'] = time.perf_counter() - t
+  return job.finish(run, points, rows)
+
+
+def _finish(cfg: Config, out: Path, results: dict, history, interrupt: Interrupt, config_path,
+            timings: dict, t: float) -> None:
+  """The run-level keys (:data:`foam_md.app.jobs.RUN_KEYS`), ``history.csv``
+  and ``results.json``."""
+  if cfg.deform.gradient is not None:  # the structure was built deformed by it
+    F = np.asarray(results.get('deformation_gradient', np.eye(3)))
+    results['deformation_gradient'] = (F @ np.asarray(cfg.deform.gradient)).tolist()
+  results.update(interrupted=interrupt.signal is not None,
+                 signal=interrupt.signal and interrupt.signal.name)
+  if interrupt.signal is not None:
+    results['stop_reason'] = interrupt.reason
+  t_out = time.perf_counter()
+  outputs.write_history(out / 'history.csv', history)
+  results.update(method=cfg.equilibrate.method, config=cfg.to_dict(),
+                 config_path=None if config_path is None else str(config_path))
+  timings.update(total_in_run=time.perf_counter() - t, output=time.perf_counter() - t_out)
+  results['timings'] = timings
+  outputs.write_json(out / 'results.json', results)
 
 
 def summary_line(results: dict, parameter: Optional[str] = None, evaluated: bool = False) -> str:

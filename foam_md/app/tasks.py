@@ -5,12 +5,14 @@
 
 Point ``i`` of a ``[sweep]`` runs the config of that point alone
 (:meth:`foam_md.app.config.Config.point`: a sweep of its one value) as a run of
-its own, :func:`foam_md.app.runner.run_config` in a worker process, into
+its own, :func:`foam_md.app.runner.run_config` in a worker process (the
+driver hands :class:`DaskSweep` that function: this module does not import
+the driver), into
 ``points/NNN/`` of the run directory (``results.json``, ``history.csv``,
 ``sweep.csv``, its trajectory frame). The sweep's ``results.json``,
 ``sweep.csv``, ``history.csv`` (its last point's) and trajectory (a frame per
 point) are then assembled from the points, with the same numbers as the
-serial run (:func:`foam_md.app.runner.run_sweep`) of the whole config.
+serial run (:class:`foam_md.app.jobs.SerialSweep`) of the whole config.
 
 A point is complete when its ``results.json`` (written last, atomically, by
 ``run_config``) records the point's config unchanged, no error and no
@@ -20,7 +22,8 @@ raises, or whose worker process dies (a crash, the out-of-memory killer),
 is reported as failed (``error`` in its ``points/NNN/results.json``, in the
 sweep's ``results.json`` and its summary line; exit status 1) and the others
 go on. The workers must see the run directory (one machine, or a shared file
-system on a cluster).
+system on a cluster). Each point is checked by its own run, in its worker:
+a bad point fails alone (only point 0 is checked before the sweep starts).
 
 JAX runs in processes, not threads: a worker is a process with one thread,
 and each task sets float64 or float32 for its process as ``foam-md run``
@@ -43,25 +46,16 @@ import msgspec
 import numpy as np
 
 from foam_md import bubbles
-
-from foam_md.io import outputs
+from foam_md.app import jobs, process
 from foam_md.app.config import Config
 from foam_md.equilibrate import History
 from foam_md.errors import FoamInputError
+from foam_md.io import outputs
 
 POINTS = 'points'
 # a local cluster's scheduler settings (see the module docstring)
 SCHEDULER_SETTINGS = {'distributed.scheduler.worker-saturation': 1.0,
                       'distributed.scheduler.allowed-failures': 0}
-
-
-def check(cfg: Config) -> None:
-  """Refuse a config that cannot run as Dask tasks (before anything is written)."""
-  if cfg.sweep.parameter is None:
-    raise FoamInputError('--workers/--scheduler: the config has no [sweep] to spread over workers')
-  if cfg.sweep.batch:
-    raise FoamInputError('sweep.batch: a batched sweep runs in one process; '
-                         'drop batch or --workers/--scheduler')
 
 
 @contextmanager
@@ -89,11 +83,6 @@ def point_dir(out: Path, index: int) -> Path:
   return Path(out) / POINTS / f'{index:03d}'
 
 
-def _config_record(cfg: Config):
-  """``cfg`` as ``results.json`` records it (``config``), to compare with one read back."""
-  return json.loads(json.dumps(msgspec.to_builtins(cfg)))
-
-
 def read_point(out: Path, cfg: Config, index: int) -> Optional[dict]:
   """The results of point ``index`` of ``cfg`` if it is complete (see the
   module docstring), else None."""
@@ -102,34 +91,35 @@ def read_point(out: Path, cfg: Config, index: int) -> Optional[dict]:
     results = json.loads(path.read_text())
   except (OSError, ValueError):
     return None
+  # cfg as results.json records it (its "config"), to compare with the one read back
+  record = json.loads(json.dumps(cfg.point(index).to_dict()))
   if (results.get('error') is not None or results.get('interrupted', True)
-      or results.get('config') != _config_record(cfg.point(index))):
+      or results.get('config') != record):
     return None
   return results
 
 
 def run_point(cfg: Config, index: int, out: Path, config_path=None,
-              compilation_cache: bool = False) -> str:
-  """Run point ``index`` of ``cfg`` into :func:`point_dir` (in a worker
-  process) unless it is complete. Returns ``'done'``, ``'skipped'`` or the
-  error's line; an error is also written to the point's ``results.json``."""
+              compilation_cache: bool = False, run_config: Callable = None) -> str:
+  """Run point ``index`` of ``cfg`` into :func:`point_dir` with ``run_config``
+  (:func:`foam_md.app.runner.run_config`; in a worker process) unless it is
+  complete. Returns ``'done'``, ``'skipped'`` or the error's line; an error
+  is also written to the point's ``results.json``."""
   if read_point(out, cfg, index) is not None:
     return 'skipped'
-  import jax
-  from foam_md.app import cli, runner
-  jax.config.update('jax_enable_x64', not cfg.equilibrate.float32)
+  process.use_float64(not cfg.equilibrate.float32)
   if compilation_cache:
-    cli.enable_compilation_cache()
+    process.enable_compilation_cache()
   point = cfg.point(index)
   try:
-    runner.run_config(point, point_dir(out, index), overwrite=True, log=lambda line: None,
-                      config_path=config_path)
+    run_config(point, point_dir(out, index), overwrite=True, log=lambda line: None,
+               config_path=config_path)
   except Exception as error:  # a point's failure is its own: reported, the sweep goes on
     line = f'{type(error).__name__}: {error}'
     point_dir(out, index).mkdir(parents=True, exist_ok=True)
     outputs.write_json(point_dir(out, index) / 'results.json',
                        {'error': line, 'traceback': traceback.format_exc(),
-                        'config': msgspec.to_builtins(point)})
+                        'config': point.to_dict()})
     return line
   return 'done'
 
@@ -143,102 +133,122 @@ def _error(status: Optional[str]) -> str:
   return status
 
 
-def _read_history(path: Path) -> History:
-  """A ``history.csv`` (:func:`foam_md.io.outputs.write_history`) read back."""
-  table = np.genfromtxt(path, delimiter=',', skip_header=1, ndmin=2).reshape(-1, 4)
-  return History(table[:, 0].astype(int), table[:, 1], table[:, 2], table[:, 3])
-
-
 def _progress(total: int):
   from tqdm import tqdm
   return tqdm(total=total, unit='point', desc='sweep', disable=not sys.stderr.isatty())
 
 
-def run_sweep(cfg: Config, out: Path, client, log: Callable = print, config_path=None,
-              interrupt=None, compilation_cache: bool = False):
-  """Run the points of ``cfg``'s sweep as tasks of ``client`` and assemble
-  the sweep's outputs in ``out`` (see the module docstring). ``interrupt``
-  (:class:`foam_md.app.runner.Interrupt`) stops waiting for the points left
-  (complete ones stay for a rerun). Returns ``(results, history of the last
-  point, timings)`` as :func:`foam_md.app.runner.run_sweep` does."""
-  import distributed
-  from foam_md.app.runner import SWEEP_KEYS, summary_line
-  t = time.perf_counter()
-  parameter, values = cfg.sweep.parameter, cfg.sweep.values
-  futures = {client.submit(run_point, cfg, i, out, config_path, compilation_cache,
-                           key=f'foam-md-point-{i}-{time.time_ns()}', pure=False): i
-             for i in range(len(values))}
-  status, pending, bar = {}, set(futures), _progress(len(values))
-  while pending and not (interrupt is not None and interrupt.reason):
-    try:
-      done, pending = distributed.wait(pending, timeout=1, return_when='FIRST_COMPLETED')
-    except distributed.TimeoutError:
-      continue
-    for future in done:
-      index = futures[future]
-      if future.status == 'finished':
-        status[index] = future.result()
-      else:
-        error = future.exception()
-        status[index] = (f'the worker process running it died ({error!r})'
-                         if isinstance(error, distributed.KilledWorker)
-                         else f'{type(error).__name__}: {error}')
-      bar.update(1)
-      results = read_point(out, cfg, index)
-      if results is not None:
-        log(summary_line(results, parameter, evaluated=cfg.equilibrate.max_steps == 0))
-      else:
-        log(f'{parameter} = {values[index]:.6g}: FAILED: {status[index]}')
-  bar.close()
-  client.cancel(list(pending))
-  points = {i: read_point(out, cfg, i) for i in range(len(values))}
-  errors = {i: _error(status.get(i)) for i, p in points.items() if p is None}
-  failed = [{'index': i, parameter: values[i], 'error': e} for i, e in errors.items()]
-  sweep = [points[i]['sweep'][0] if points[i] is not None else
-           {parameter: values[i], **dict.fromkeys(SWEEP_KEYS), 'converged': False,
-            'valid': False, 'error': errors[i]}
-           for i in range(len(values))]
-  complete = [i for i, p in points.items() if p is not None]
-  results = {}
-  if complete:
-    # the last point's results, less what run_config adds for the sweep as a whole
-    results = {k: v for k, v in points[complete[-1]].items()
-               if k not in ('sweep', 'config', 'config_path', 'timings', 'interrupted',
-                            'signal', 'method')}
-  results.setdefault('steps', 0)  # no point complete: none to report
-  results.update(sweep=sweep, converged=all(p['converged'] for p in sweep),
-                 valid=all(p['valid'] for p in sweep), failed_points=failed,
-                 skipped_points=sorted(i for i, s in status.items() if s == 'skipped'))
-  _assemble_files(cfg, out, parameter, sweep, complete)
-  history = (_read_history(point_dir(out, complete[-1]) / 'history.csv') if complete
-             else History(*(np.zeros(0),) * 4))
-  return results, history, {'points': time.perf_counter() - t}
+class Finished(jobs.Point):
+  """A point a worker ran: its ``results.json`` ``record`` read back, with
+  every compute already applied there (no scene in this process)."""
 
+  def __init__(self, out: Path, index: int, record: dict):
+    self.out, self.index, self.record, self.framed = out, index, record, True
 
-def _assemble_files(cfg: Config, out: Path, parameter: str, sweep: list, complete: list) -> None:
-  """The sweep's ``sweep.csv`` and trajectory (a frame per complete point) from its points."""
-  rows = [{**p, 'energy': p['energy'] or dict.fromkeys(('total', 'contacts', 'external'))}
-          for p in sweep]
-  outputs.write_sweep(out / 'sweep.csv', parameter, rows)
-  name = cfg.output.trajectory_file
-  if name is None or not complete:
-    return
-  if outputs.trajectory_format(name) == 'extxyz':
-    # the points' own bytes: the text of a frame read back has lost digits
-    tmp = out / (name + '.tmp')
-    with open(tmp, 'wb') as handle:
-      for index in complete:
-        handle.write((point_dir(out, index) / name).read_bytes())
-    tmp.replace(out / name)
-    return
-  writer = None
-  for index in complete:
-    atoms = outputs.read_trajectory(point_dir(out, index) / name, -1)
+  def describe(self) -> dict:
+    return {}
+
+  def row(self, computes) -> dict:
+    return {k: v for k, v in self.record.items() if k not in jobs.RUN_KEYS}
+
+  @property
+  def history(self) -> History:
+    h = outputs.read_history(point_dir(self.out, self.index) / 'history.csv')
+    return History(h['step'].astype(int), h['max_force'], h['mean_force'], h['energy'])
+
+  def write_frame(self, writer) -> None:
+    path = point_dir(self.out, self.index) / writer.path.name
+    if writer.format == 'extxyz':
+      # the point's own bytes: the text of a frame read back has lost digits
+      writer.write_encoded(path.read_bytes())
+      return
+    atoms = outputs.read_trajectory(path, -1)
     positions, radii, box = bubbles.to_arrays(atoms)
-    template = bubbles.from_arrays(positions, radii, box, fixed=atoms.arrays['fixed'])
-    if writer is None:
-      writer = outputs.TrajectoryWriter(out / name, template)
-    writer.template = template
-    writer.write(atoms.info['step'], positions, atoms.get_forces(), atoms.info['energy'])
-  if writer is not None:
-    writer.close()
+    writer.write(atoms.info['step'], positions, atoms.get_forces(), atoms.info['energy'],
+                 bubbles.from_arrays(positions, radii, box, fixed=atoms.arrays['fixed']))
+
+
+class DaskSweep(jobs.Job):
+  """The points of a ``[sweep]`` as tasks of a ``distributed.Client`` (see
+  the module docstring); ``run_config``: the driver each worker runs a point
+  with. Yields the complete points as they finish."""
+
+  def __init__(self, cfg, base=None, log=print, client=None, run_config=None, config_path=None,
+               compilation_cache: bool = False):
+    super().__init__(cfg, base, log)
+    self.client, self.run_config = client, run_config
+    self.config_path, self.compilation_cache = config_path, compilation_cache
+
+  @classmethod
+  def wanted(cls, cfg, dask):
+    return dask
+
+  def check(self):
+    if self.cfg.sweep.parameter is None:
+      raise FoamInputError('--workers/--scheduler: the config has no [sweep] to spread over '
+                           'workers')
+    if self.cfg.sweep.batch:
+      raise FoamInputError('sweep.batch: a batched sweep runs in one process; '
+                           'drop batch or --workers/--scheduler')
+    self.label = self.cfg.sweep.parameter
+    self._scene(self.cfg.point(0))  # the first point's refusals before the cluster works
+
+  def states(self, run):
+    import distributed
+    values = self.cfg.sweep.values
+    futures = {self.client.submit(run_point, self.cfg, i, run.out, self.config_path,
+                                  self.compilation_cache, self.run_config,
+                                  key=f'foam-md-point-{i}-{time.time_ns()}', pure=False): i
+               for i in range(len(values))}
+    self.status, pending, bar = {}, set(futures), _progress(len(values))
+    while pending and not run.stopped():
+      try:
+        done, pending = distributed.wait(pending, timeout=1, return_when='FIRST_COMPLETED')
+      except distributed.TimeoutError:
+        continue
+      for future in done:
+        index = futures[future]
+        self.status[index] = self._status(future)
+        bar.update(1)
+        record = read_point(run.out, self.cfg, index)
+        if record is not None:
+          yield Finished(run.out, index, record)
+        else:
+          self.log(f'{self.label} = {values[index]:.6g}: FAILED: {self.status[index]}')
+    bar.close()
+    self.client.cancel(list(pending))
+
+  @staticmethod
+  def _status(future) -> str:
+    import distributed
+    if future.status == 'finished':
+      return future.result()
+    error = future.exception()
+    return (f'the worker process running it died ({error!r})'
+            if isinstance(error, distributed.KilledWorker) else f'{type(error).__name__}: {error}')
+
+  def finish(self, run, points, rows):
+    values, parameter = self.cfg.sweep.values, self.label
+    done = {p.index: (p, r) for p, r in zip(points, rows)}
+    errors = {i: _error(self.status.get(i)) for i in range(len(values)) if i not in done}
+    sweep = [done[i][0].record['sweep'][0] if i in done else
+             {parameter: values[i], **dict.fromkeys(jobs.SWEEP_KEYS), 'converged': False,
+              'valid': False, 'error': errors[i]}
+             for i in range(len(values))]
+    complete = sorted(done)
+    results, history = {'steps': 0}, History(*(np.zeros(0),) * 4)  # no point complete: none
+    if complete:
+      last, row = done[complete[-1]]
+      results, history = dict(row), last.history
+    results.update(sweep=sweep, converged=all(p['converged'] for p in sweep),
+                   valid=all(p['valid'] for p in sweep),
+                   failed_points=[{'index': i, parameter: values[i], 'error': e}
+                                  for i, e in errors.items()],
+                   skipped_points=sorted(i for i, s in self.status.items() if s == 'skipped'))
+    rows = [{**p, 'energy': p['energy'] or dict.fromkeys(('total', 'contacts', 'external'))}
+            for p in sweep]
+    outputs.write_sweep(run.out / 'sweep.csv', parameter, rows)
+    if run.writer is not None:
+      for index in complete:  # in the sweep's order, not as they finished
+        done[index][0].write_frame(run.writer)
+    return results, history

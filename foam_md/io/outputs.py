@@ -38,6 +38,7 @@ every prefix of it readable (see :class:`TrajectoryWriter` for how).
 ``results.json`` is written atomically. Existing outputs are never replaced
 unless ``overwrite`` is set.
 """
+import contextlib
 import csv
 import io
 import json
@@ -56,6 +57,7 @@ import ase.io
 from ase import Atoms
 from ase.calculators.singlepoint import SinglePointCalculator
 
+from foam_md import deform
 from foam_md.errors import FoamInputError
 
 # what a run writes, and the plots `foam-md plot` adds (a rerun replaces them all)
@@ -228,13 +230,25 @@ class TrajectoryWriter:
     fsync: wait for each frame to reach the disk.
   """
 
-  def __init__(self, path, atoms, fsync: bool = False):
+  def __init__(self, path, atoms=None, fsync: bool = False):
     self.path, self.template, self.fsync = Path(path), atoms, fsync
     self.format = trajectory_format(path)
     self.frames = 0
     self._appender = None
 
-  def write(self, step, positions, forces, energy):
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()
+    return False
+
+  def write(self, step, positions, forces, energy, template=None):
+    """Append a frame of the bubbles of ``template`` (default :attr:`template`;
+    ``Atoms`` with ``radius``, ``fixed`` and the cell) at ``positions``
+    ``[n, 3]`` with net ``forces`` ``[n, 3]`` and ``energy``, after ``step``."""
+    if template is not None:
+      self.template = template
     atoms = self.template.copy()
     atoms.positions = np.asarray(positions)
     forces = np.asarray(forces)
@@ -243,7 +257,11 @@ class TrajectoryWriter:
     # energy and forces travel as calculator results: ASE reads them back with
     # atoms.get_potential_energy() / get_forces(), OVITO as frame attributes
     atoms.calc = SinglePointCalculator(atoms, energy=float(energy), forces=forces)
-    data = _ENCODERS[self.format](atoms)
+    self.write_encoded(_ENCODERS[self.format](atoms))
+
+  def write_encoded(self, data: bytes) -> None:
+    """Append one frame already encoded in the writer's format (an extended-XYZ
+    frame's bytes as another file holds them, e.g. a Dask point's)."""
     if self._appender is None:
       # its own session: a Ctrl-C meant for the run does not reach it
       self._appender = subprocess.Popen(
@@ -442,13 +460,44 @@ def find_trajectory(run_dir) -> Optional[Path]:
   return found[0] if found else None
 
 
+def trajectory(run_dir, name: Optional[str]):
+  """The trajectory writer of a run into ``run_dir / name`` (a context
+  manager that closes it however the run ends), or None for no ``name``."""
+  return contextlib.nullcontext() if name is None else TrajectoryWriter(Path(run_dir) / name)
+
+
+HISTORY_COLUMNS = ('step', 'max_force', 'mean_force', 'energy')
+
+
 def write_history(path, history) -> None:
   """``step,max_force,mean_force,energy`` rows of a :class:`History`."""
   with open(path, 'w', newline='') as handle:
     out = csv.writer(handle)
-    out.writerow(['step', 'max_force', 'mean_force', 'energy'])
+    out.writerow(HISTORY_COLUMNS)
     for s, a, b, e in zip(history.step, history.max_force, history.mean_force, history.energy):
       out.writerow([int(s), repr(float(a)), repr(float(b)), '' if math.isnan(e) else repr(float(e))])
+
+
+def read_history(path) -> dict:
+  """Columns of a ``history.csv`` (:func:`write_history`) as float arrays
+  ``[rows]``: ``{'step', 'max_force', 'mean_force', 'energy'}``, energy NaN
+  on the rows where it was not logged."""
+  path = Path(path)
+  with open(path, newline='') as stream:
+    reader = csv.DictReader(stream)
+    missing = set(HISTORY_COLUMNS[:3]) - set(reader.fieldnames or ())
+    if missing:
+      raise FoamInputError(f'{path}: not a history.csv (missing column {", ".join(sorted(missing))})')
+    rows = []
+    for line, row in enumerate(reader, start=2):
+      try:
+        rows.append([float(row[k]) for k in HISTORY_COLUMNS[:3]]
+                    + [float(row.get('energy') or 'nan')])
+      except (TypeError, ValueError):
+        raise FoamInputError(f'{path}, line {line}: not a number') from None
+  if not rows:
+    raise FoamInputError(f'{path}: no rows')
+  return dict(zip(HISTORY_COLUMNS, np.array(rows).T))
 
 
 def _plain(value):
@@ -486,3 +535,22 @@ def write_sweep(path, parameter, rows) -> None:
       e = r['energy']
       out.writerow([r[parameter], r['converged'], r['valid'], r['steps'], r['max_force'],
                     e['total'], e['contacts'], e['external'], r.get('pressure')])
+
+
+def write_path(path, points) -> None:
+  """``sweep.csv`` of a strain path: one row per step (``strain``, convergence,
+  energies, pressure, liquid fraction, :func:`foam_md.deform.path_stress`, the
+  rearrangement since the last step (:func:`foam_md.deform.contact_changes`; empty on the
+  first) and the 9 stress components ``stress_xx, stress_xy, ...`` row by
+  row; a step without a finite stress has them empty)."""
+  with open(path, 'w', newline='') as handle:
+    out = csv.writer(handle)
+    out.writerow(['strain', 'converged', 'valid', 'steps', 'max_force', 'energy_total',
+                  'energy_contacts', 'energy_external', 'pressure', 'liquid_fraction',
+                  'path_stress', *deform.REARRANGEMENT_KEYS, *deform.STRESS_COLUMNS])
+    for p in points:
+      e, stress = p['energy'], p['stress']
+      out.writerow([p['strain'], p['converged'], p['valid'], p['steps'], p['max_force'],
+                    e['total'], e['contacts'], e['external'], p['pressure'], p['liquid_fraction'],
+                    p['path_stress'], *('' if p[k] is None else p[k] for k in deform.REARRANGEMENT_KEYS),
+                    *(np.ravel(stress) if stress is not None else [''] * 9)])

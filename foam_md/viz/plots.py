@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Patch
 
 from foam_md.errors import FoamInputError
-from foam_md.io.outputs import find_trajectory
+from foam_md.io.outputs import find_trajectory, read_history
 from foam_md.viz.render import FIXED_COLOUR, FREE_COLOUR, read_frame
 
 _HISTORY = 'history.csv'
@@ -88,31 +88,6 @@ def plot_run(run_dir, out_dir=None, overwrite=False):
     fig.savefig(out / name, dpi=120)
     paths.append(out / name)
   return paths
-
-
-def read_history(path):
-  """Columns of a history.csv as float arrays [rows].
-
-  Returns {'step', 'max_force', 'mean_force', 'energy'}; energy is NaN on rows
-  where it was not logged.
-  """
-  path = Path(path)
-  with open(path, newline='') as stream:
-    reader = csv.DictReader(stream)
-    missing = {'step', 'max_force', 'mean_force'} - set(reader.fieldnames or ())
-    if missing:
-      raise FoamInputError(f'{path}: not a history.csv (missing column {", ".join(sorted(missing))})')
-    rows = []
-    for line, row in enumerate(reader, start=2):
-      try:
-        rows.append([float(row[k]) for k in ('step', 'max_force', 'mean_force')]
-                    + [float(row.get('energy') or 'nan')])
-      except (TypeError, ValueError):
-        raise FoamInputError(f'{path}, line {line}: not a number') from None
-  if not rows:
-    raise FoamInputError(f'{path}: no rows')
-  columns = np.array(rows).T
-  return dict(zip(('step', 'max_force', 'mean_force', 'energy'), columns))
 
 
 def read_path(path):

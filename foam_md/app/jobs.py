@@ -1,0 +1,394 @@
+"""The run modes of a config, one :class:`Job` each, for the one driver of
+:func:`foam_md.app.runner.run_config`.
+
+A job has one small interface, as ASE's optimisers share one ``irun``:
+
+``Job.wanted(cfg, dask)``
+  whether the config asks for this mode (the driver takes the first job of
+  :data:`foam_md.app.runner.JOBS` that says yes);
+``job.check()``
+  builds what the job needs (the scenes of every point, a path's
+  deformable body) and makes every refusal of the mode, before the run
+  directory is touched;
+``job.states(run)``
+  yields a :class:`Point` per state: the end of a single run, each sweep
+  point, each step of a strain path, the state at a pressure;
+``job.finish(run, points, rows)``
+  writes the mode's own tables (``sweep.csv``) and returns ``(results,
+  history)``, the run-level ``results.json`` keys of the rows.
+
+The driver applies the same per-state computes (:data:`foam_md.app.runner.COMPUTES`:
+the analysis, ``structure_order``, ``column_structure``, ``moduli``) to
+every point a job yields, writes its trajectory frame with the run's one
+writer, and logs its summary line, so every mode gets the same outputs.
+A new mode (a flow job of a ``[flow]`` table) is one more subclass that
+says when it is wanted and yields its states.
+"""
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+
+from foam_md import barostat, bubbles, deform, mechanics, precision
+from foam_md.app.config import Config, File, Random, Sweep
+from foam_md.app.limits import check_size
+from foam_md.equilibrate import History, Result
+from foam_md.errors import FoamInputError
+from foam_md.io import outputs
+from foam_md.models import Durian
+from foam_md.observers import Observer
+from foam_md.scene import Scene
+
+# A pre-relaxation only has to bring a random start within the Morse-Witten
+# range, not to converge: 100 (float64) and 10 (float32) times the force
+# tolerances of foam_md.precision, and at most this many steps
+PRERELAX_FORCE_TOL = {np.dtype(np.float64): 100 * precision.force_tol(np.float64),
+                      np.dtype(np.float32): 10 * precision.force_tol(np.float32)}
+PRERELAX_MAX_STEPS = 20_000
+# the keys of results.json that the driver adds for the run as a whole (not a state's)
+RUN_KEYS = ('sweep', 'config', 'config_path', 'timings', 'interrupted', 'signal', 'method')
+
+
+def build_scene(cfg: Config, liquid_fraction: Optional[float] = None,
+                base: Optional[Path] = None) -> Scene:
+  """The :class:`Scene` of a config: its structure (at ``liquid_fraction``,
+  a sweep point, when given; a relative structure file is read from
+  ``base``), model and external terms as they are."""
+  atoms = cfg.structure.build(liquid_fraction, base)
+  if isinstance(cfg.structure, File):  # its size is known only now
+    check_size(cfg, len(atoms), atoms.cell.lengths() if atoms.pbc.any() else None,
+               'structure.path')
+  if cfg.deform.gradient is not None:
+    atoms = deform.deformed(atoms, cfg.deform.gradient)
+    if atoms.pbc.any():
+      deform.check_box_width(np.asarray(atoms.cell), cfg.model.interaction_range(
+          bubbles.to_arrays(atoms)[1]), 'deform.gradient')
+  eq = cfg.equilibrate
+  fixed = {} if cfg.structure.fixed is None else {'fixed': cfg.structure.fixed}
+  return Scene.from_atoms(atoms, model=cfg.model, externals=cfg.external,
+                          neighbor_list=eq.neighbor_list, skin=eq.skin, **fixed)
+
+
+def start_positions(scene: Scene, cfg: Config, log: Callable = print,
+                    observers=()) -> np.ndarray:
+  """Where a run of ``scene`` starts: its positions, relaxed first with Durian
+  springs where the model has a range of validity and the start may lie far
+  outside it (random packings overlap deeply; the Morse-Witten contact
+  equations have no solution there). ``prerelax = "auto"`` does it for
+  random packings. ``scene`` is not changed; ``observers`` (an
+  interrupt's) see the pre-relaxation too."""
+  wanted = cfg.equilibrate.prerelax
+  if wanted == 'auto':
+    wanted = isinstance(cfg.structure, Random)
+  if not wanted or not scene.parts.range_limited:
+    return scene.positions
+  durian = scene.replace(model=Durian())
+  result = durian.equilibrate(
+      force_tol=PRERELAX_FORCE_TOL[np.dtype(precision.default_dtype())],
+      max_steps=min(cfg.equilibrate.max_steps, PRERELAX_MAX_STEPS), observers=observers)
+  log(f'pre-relaxed with Durian springs: {result.steps} steps, max force {result.max_force:.2e}')
+  return np.asarray(result.position)
+
+
+def minimiser_keys(result: Result) -> dict:
+  """The minimiser's part of a state's ``results.json`` keys."""
+  return dict(converged=result.converged, steps=result.steps, max_force=result.max_force,
+              stop_reason=result.stop_reason, positions=np.asarray(result.position).tolist(),
+              neighbor_reallocations=result.reallocations, neighbor_rebuilds=result.rebuilds)
+
+
+class Point:
+  """A state a job yields: the bubbles of ``scene`` where the minimiser's
+  ``result`` left them, as they are (``state`` None) or in a deformed box
+  (``state``: a :class:`foam_md.deform.State`, with real positions, box,
+  forces and analysis).
+
+  Args:
+    keys: the job's own ``results.json`` keys of the state (the swept value,
+      the strain, the pressure search's), laid over the computed ones.
+    energy_kwargs: the traced parameters the state was relaxed at (``r0``).
+    framed: its frames are in the trajectory already (a run that streams them).
+  """
+
+  def __init__(self, scene: Scene, result: Result, keys: Optional[dict] = None,
+               state: Optional[deform.State] = None, energy_kwargs: Optional[dict] = None,
+               framed: bool = False):
+    self.scene, self.result, self.state = scene, result, state
+    self.keys, self.energy_kwargs, self.framed = keys or {}, energy_kwargs or {}, framed
+
+  @property
+  def positions(self) -> np.ndarray:
+    """Real centres ``[n, 3]``."""
+    return self.state.positions if self.state is not None else np.asarray(self.result.position)
+
+  @property
+  def box(self):
+    """The state's box: None (free space) or ``[3, 3]``."""
+    return self.state.box if self.state is not None else self.scene.space.box
+
+  @functools.cached_property
+  def analysis(self):
+    """The :class:`~foam_md.analysis.Analysis` of the state."""
+    if self.state is not None:
+      return self.state.analysis
+    return self.scene.analyse(self.result.position, self.result.neighbor, **self.energy_kwargs)
+
+  @property
+  def history(self) -> History:
+    return self.result.history
+
+  def describe(self) -> dict:
+    """The scene's static ``results.json`` keys."""
+    return self.scene.describe()
+
+  def row(self, computes) -> dict:
+    """The state's ``results.json`` keys: those of each compute
+    (``compute(point, row)`` adds its keys), then :attr:`keys`."""
+    row = {}
+    for compute in computes:
+      compute(self, row)
+    row.update(self.keys)
+    return row
+
+  def write_frame(self, writer) -> None:
+    """Append the state to the trajectory (in its own box)."""
+    if self.state is not None:
+      s = self.state
+      writer.write(s.result.steps, s.positions, s.forces, s.analysis.energy['total'],
+                   bubbles.from_arrays(s.positions, self.scene.radii, s.box, fixed=~self.scene.free))
+    else:
+      R = self.result.position
+      writer.write(self.result.steps, R, self.scene.forces(R, **self.energy_kwargs),
+                   self.result.energy, self.scene.to_atoms())
+
+
+@dataclass
+class Run:
+  """What the driver hands a job: the run directory ``out``, the trajectory
+  ``writer`` (None: none), ``observers`` of every relaxation (an
+  interrupt's), ``stopped`` (the stop reason asked for, or None), ``log``."""
+  out: Path
+  writer: object
+  observers: list
+  stopped: Callable[[], Optional[str]]
+  log: Callable
+  record_every: Optional[int] = None
+
+  def frames(self, template) -> list:
+    """:attr:`observers` and one that streams a run's recorded frames to the
+    trajectory, bubbles as ``template`` (``Atoms``: radii, fixed, cell)."""
+    if self.writer is None:
+      return list(self.observers)
+    self.writer.template = template
+    # first: a stop reason of an earlier observer skips the later ones
+    return [Observer(lambda report: self.writer.write_frames(report.frames)), *self.observers]
+
+
+class Job:
+  """A run mode (see the module docstring). ``cfg``: the config; ``base``:
+  the folder relative structure files are read from; ``log``: summary lines.
+
+  Attributes:
+    label: the key that tells the job's states apart in their rows and
+      summary lines (``'r0'``, ``'strain'``), None for a job of one state.
+  """
+  label: Optional[str] = None
+
+  def __init__(self, cfg: Config, base: Optional[Path] = None, log: Callable = print):
+    self.cfg, self.base, self.log = cfg, base, log
+
+  @classmethod
+  def wanted(cls, cfg: Config, dask: bool) -> bool:
+    raise NotImplementedError
+
+  def check(self) -> None:
+    """Build what the job needs; refuse bad input (before anything is written)."""
+    raise NotImplementedError
+
+  def states(self, run: Run) -> Iterator[Point]:
+    raise NotImplementedError
+
+  def finish(self, run: Run, points: list, rows: list):
+    """``(results, history)``: the last state's keys and scene (its history)."""
+    return {**points[-1].describe(), **rows[-1]}, points[-1].history
+
+  def note(self, row: dict) -> str:
+    """What the summary line of a state adds to the common part."""
+    return ''
+
+  # shared steps
+
+  def _scene(self, cfg: Config) -> Scene:
+    scene = build_scene(cfg, base=self.base)
+    if self.cfg.analysis.moduli:
+      mechanics.check_scene(scene)  # the scene's own refusals, before anything runs
+    return scene
+
+  def _start(self, scene: Scene, run: Run) -> np.ndarray:
+    return start_positions(scene, self.cfg, self.log, run.observers)
+
+
+class Single(Job):
+  """One equilibration, every recorded frame streamed to the trajectory."""
+
+  @classmethod
+  def wanted(cls, cfg, dask):
+    return True
+
+  def check(self):
+    self.scene = self._scene(self.cfg)
+
+  def states(self, run):
+    result = self.scene.equilibrate(self._start(self.scene, run), self.cfg.equilibrate,
+                                    observers=run.frames(self.scene.to_atoms()),
+                                    record_every=run.record_every if run.writer else None)
+    yield Point(self.scene, result, framed=True)
+
+
+SWEEP_KEYS = ('converged', 'valid', 'steps', 'max_force', 'energy', 'positions', 'pressure',
+              'validity_reason')
+
+
+class _Points(Job):
+  """A job of several states: ``results.json`` holds the last one's keys and
+  ``sweep``, one row of ``ROW_KEYS`` per state; ``sweep.csv`` one line each."""
+  ROW_KEYS = SWEEP_KEYS
+
+  def finish(self, run, points, rows):
+    results, history = super().finish(run, points, rows)
+    results.update(sweep=[{k: r[k] for k in (self.label, *self.ROW_KEYS)} for r in rows],
+                   converged=all(r['converged'] for r in rows),
+                   valid=all(r['valid'] for r in rows))
+    self._table(run.out / 'sweep.csv', rows)
+    return results, history
+
+  def _table(self, path, rows):
+    outputs.write_sweep(path, self.label, rows)
+
+
+class SerialSweep(_Points):
+  """One equilibration per ``[sweep]`` value, one after another: an ``r0``
+  sweep on one scene (one compilation), a structure parameter on a scene
+  per point, every scene built (and checked) before the first runs."""
+
+  @classmethod
+  def wanted(cls, cfg, dask):
+    return cfg.sweep.parameter is not None
+
+  def check(self):
+    self.label = self.cfg.sweep.parameter
+    structural = self.label in Sweep.STRUCTURE_PARAMETERS
+    self.scenes = [self._scene(self.cfg.point(i)) if structural or i == 0 else None
+                   for i in range(len(self.cfg.sweep.values))]
+
+  def states(self, run):
+    positions = None
+    for index, value in enumerate(self.cfg.sweep.values):
+      if index > 0 and run.stopped():
+        return
+      if self.scenes[index] is not None:
+        scene = self.scenes[index]
+        positions = self._start(scene, run)
+      kwargs = {'r0': value} if self.label == 'r0' else {}
+      result = scene.equilibrate(positions, self.cfg.equilibrate, observers=run.observers,
+                                 **kwargs)
+      yield Point(scene, result, {self.label: value}, energy_kwargs=kwargs)
+
+
+class Batch(SerialSweep):
+  """All ``r0`` points at once, one vmapped chunk (all pairs only; it runs
+  to its end: it has no chunk ends to stop at)."""
+
+  @classmethod
+  def wanted(cls, cfg, dask):
+    return cfg.sweep.batch and not dask
+
+  def check(self):
+    super().check()
+    if self.scenes[0].uses_neighbor_list:
+      raise FoamInputError('sweep.batch: a batched sweep needs all pairs, and this scene uses '
+                           'a neighbour list; set equilibrate.neighbor_list = false or drop batch')
+
+  def states(self, run):
+    scene, values = self.scenes[0], self.cfg.sweep.values
+    results = scene.equilibrate_batch(self._start(scene, run), self.cfg.equilibrate,
+                                      r0=np.asarray(values, float))
+    for value, result in zip(values, results):
+      yield Point(scene, result, {'r0': value}, energy_kwargs={'r0': value})
+
+
+class Pressure(Job):
+  """The box and the bubbles relaxed to ``[equilibrate] pressure``
+  (:func:`foam_md.barostat.relax_at_pressure`); one state, the end one."""
+
+  @classmethod
+  def wanted(cls, cfg, dask):
+    return cfg.equilibrate.pressure is not None
+
+  def check(self):
+    self.scene, eq = self._scene(self.cfg), self.cfg.equilibrate
+    self.axis = None if eq.pressure_axis is None else 'xyz'.index(eq.pressure_axis)
+    barostat.check_target(self.scene, eq.pressure, self.axis)
+
+  def states(self, run):
+    eq = self.cfg.equilibrate
+    outcome = barostat.relax_at_pressure(
+        self.scene, self._start(self.scene, run), pressure=eq.pressure, axis=self.axis,
+        pressure_tol=eq.pressure_tol, stop=run.stopped, observers=run.observers, settings=eq)
+    self.outcome = outcome
+    yield Point(self.scene, outcome.state.result, outcome.to_json(), outcome.state)
+
+  def note(self, row):
+    o = self.outcome
+    return (f'; pressure {o.reached:.10g} (target {o.target:.10g}) at liquid fraction '
+            f'{row["liquid_fraction"]:.10g} after {o.relaxations} relaxations of the box')
+
+
+PATH_KEYS = ('stress', 'path_stress', 'energy', 'converged', 'valid', 'validity_reason', 'steps',
+             'max_force', 'pressure', 'liquid_fraction', 'box', 'positions',
+             *deform.REARRANGEMENT_KEYS)
+
+
+class StrainPath(_Points):
+  """The quasi-static strain path of ``[deform]`` (:mod:`foam_md.deform`):
+  one relaxation per amplitude, each from the last, on one compiled
+  program, stopping after a state that is not valid (the next would start
+  from it); every step checked before the first."""
+  label = 'strain'
+  ROW_KEYS = PATH_KEYS
+
+  @classmethod
+  def wanted(cls, cfg, dask):
+    return cfg.deform.mode is not None
+
+  def check(self):
+    scene, d = self._scene(self.cfg), self.cfg.deform
+    if not scene.space.periodic:
+      raise FoamInputError('deform.mode: a strain path needs a periodic box (free space has none)')
+    self.path = d.path()
+    self.body = deform.Deformable(scene, gradients=self.path, settings=self.cfg.equilibrate)
+    for amplitude, F in zip(d.amplitudes, self.path):
+      self.body.check(F, f'deform.amplitudes: at {amplitude:g}')
+
+  def states(self, run):
+    d, body = self.cfg.deform, self.body
+    body.start(self._start(body.base, run))
+    body.settings['observers'] = run.observers
+    state = None
+    for index, (amplitude, F) in enumerate(zip(d.amplitudes, self.path)):
+      if index > 0 and run.stopped():
+        return
+      before, state = state, body.relax(F)
+      stress = state.to_json()['stress']
+      keys = {'strain': amplitude, **deform.contact_changes(before, state),
+              'path_stress': None if stress is None else deform.path_stress(
+                  stress, d.mode, amplitude, d.plane, d.axis)}
+      yield Point(body.base, state.result, keys, state)
+      if not state.analysis.valid:
+        return
+
+  def _table(self, path, rows):
+    outputs.write_path(path, rows)
+
