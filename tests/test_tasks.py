@@ -153,3 +153,43 @@ def test_a_seed_sweep_needs_a_random_packing_and_is_one_sweep():
     config.loads(SWEEP.replace('seed = [0, 1, 2]', 'seed = [0, -1]'))
   point = config.loads(SWEEP).point(2)
   assert point.structure.seed == 2 and point.sweep.seed == [2]
+
+
+def _always_dies(cfg, index, out, *args):
+  os._exit(3)
+
+
+def test_moduli_are_the_points_own_and_no_complete_point_is_no_error(tmp_path, client,
+                                                                    monkeypatch):
+  # polydisperse seeds: each point's radii and box are its own
+  text = SWEEP.replace('seed = [0, 1, 2]', 'seed = [0, 1]') + '\n[analysis]\nmoduli = true\n'
+  cfg, out = config.loads(text), tmp_path / 'sweep'
+  results = run_config(cfg, out, log=quiet, client=client)
+  assert results['failed_points'] == []
+  last = json.loads((tasks.point_dir(out, 1) / 'results.json').read_text())
+  # the worker's numbers, not recomputed here (with point 0's scene)
+  assert results['moduli'] == last['moduli'] and results['moduli']['bulk'] > 0
+  assert [p['moduli'] for p in results['sweep']] == [
+      json.loads((tasks.point_dir(out, i) / 'results.json').read_text())['moduli']
+      for i in range(2)]
+  # every worker dies: a sweep of failed points, without moduli, not an exception
+  cloudpickle.register_pickle_by_value(sys.modules[__name__])
+  monkeypatch.setattr(tasks, 'run_point', _always_dies)
+  try:
+    none = run_config(cfg, tmp_path / 'none', log=quiet, client=client)
+  finally:
+    monkeypatch.undo()
+    cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+  assert [p['index'] for p in none['failed_points']] == [0, 1] and 'moduli' not in none
+  assert none['steps'] == 0 and not none['converged'] and cli.exit_status(cfg, none) == 1
+
+
+def test_the_command_line_checks_a_dask_config_once(tmp_path, client, monkeypatch):
+  calls = []
+  check = tasks.DaskSweep.check
+  monkeypatch.setattr(tasks.DaskSweep, 'check', lambda self: calls.append(1) or check(self))
+  path = tmp_path / 'single.toml'
+  path.write_text(SWEEP.split('[sweep]')[0])
+  argv = ['run', str(path), '--out', str(tmp_path / 'run'), '--quiet']
+  assert cli.main(argv + ['--scheduler', client.scheduler.address]) == 2
+  assert calls == [1] and not (tmp_path / 'run').exists()

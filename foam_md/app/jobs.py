@@ -251,14 +251,23 @@ SWEEP_KEYS = ('converged', 'valid', 'steps', 'max_force', 'energy', 'positions',
               'validity_reason')
 
 
+# the keys of a state's row that only some configs ask for (``[analysis] moduli``)
+OPTIONAL_ROW_KEYS = ('moduli', 'moduli_error')
+
+
 class _Points(Job):
   """A job of several states: ``results.json`` holds the last one's keys and
-  ``sweep``, one row of ``ROW_KEYS`` per state; ``sweep.csv`` one line each."""
+  ``sweep``, one row of ``ROW_KEYS`` (and of the ``OPTIONAL_ROW_KEYS`` it
+  has) per state; ``sweep.csv`` one line each."""
   ROW_KEYS = SWEEP_KEYS
+
+  def _sweep_row(self, row: dict) -> dict:
+    return {**{k: row[k] for k in (self.label, *self.ROW_KEYS)},
+            **{k: row[k] for k in OPTIONAL_ROW_KEYS if k in row}}
 
   def finish(self, run, points, rows):
     results, history = super().finish(run, points, rows)
-    results.update(sweep=[{k: r[k] for k in (self.label, *self.ROW_KEYS)} for r in rows],
+    results.update(sweep=[self._sweep_row(r) for r in rows],
                    converged=all(r['converged'] for r in rows),
                    valid=all(r['valid'] for r in rows))
     self._table(run.out / 'sweep.csv', rows)
