@@ -121,7 +121,7 @@ def analyse(evaluation: Evaluation, positions, radii, space, walls,
   records = contact_records(report)
   for rec in records:
     if 'wall' in rec:  # the wall named: "wall" or "cylinder" (results["walls"][k] has the rest)
-      rec['wall_kind'] = walls[rec['wall']].__struct_config__.tag
+      rec['wall_kind'] = walls[rec['wall']].tag
   i, j = mechanics.force_contacts(report)
   rattler = mechanics.rattlers(i, j, len(radii), fixed)
   # + 0. turns the -0. of a foam without contacts (-Phi at f = 0) into 0.

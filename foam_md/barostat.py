@@ -39,6 +39,7 @@ PRESSURE_TOL = 1e-8
 FIRST_STEP = 0.01
 RANGE_RESOLUTION = 1e-7
 MAX_RELAXATIONS = 200
+AXIS = 'equilibrate.pressure_axis'  # how errors name the axis
 
 
 @dataclass(frozen=True)
@@ -87,17 +88,6 @@ def _gradient(s, axis):
   return F
 
 
-def axial_length(box, axis: int) -> float:
-  """The box's length along ``axis`` (its cell vector along it; the other two
-  must lie across it, as in an orthorhombic box)."""
-  box = np.asarray(box, float)
-  along = np.flatnonzero(np.abs(box[:, axis]) > 1e-12)
-  if len(along) != 1 or np.any(np.abs(np.delete(box[along[0]], axis)) > 1e-12):
-    raise FoamInputError('equilibrate.pressure_axis: the axial mode needs one cell vector along '
-                         'the axis and the other two across it (an orthorhombic box)')
-  return float(abs(box[along[0], axis]))
-
-
 def check_target(scene, pressure: Optional[float] = None, axis: Optional[int] = None,
                  force: Optional[float] = None) -> float:
   """The target of :func:`relax_at_pressure` (the pressure, or with ``axis``
@@ -105,7 +95,7 @@ def check_target(scene, pressure: Optional[float] = None, axis: Optional[int] = 
   a box that is not periodic, an axis the box has no length along, a target
   that is not > 0."""
   if axis is not None and axis not in (0, 1, 2):
-    raise FoamInputError(f'equilibrate.pressure_axis: expected 0, 1 or 2, got {axis!r}')
+    raise FoamInputError(f'{AXIS}: expected 0, 1 or 2, got {axis!r}')
   if not scene.space.periodic:
     raise FoamInputError('equilibrate.pressure: a pressure needs a periodic box (free space has '
                          'no volume)')
@@ -113,8 +103,7 @@ def check_target(scene, pressure: Optional[float] = None, axis: Optional[int] = 
     if axis is None or pressure is not None:
       raise FoamInputError('equilibrate.pressure: give a pressure, or an axis and a force')
     # dE/dL = -stress_aa V / L, and axial scaling keeps V / L
-    box = scene.space.box
-    pressure = force * axial_length(box, axis) / abs(np.linalg.det(box))
+    pressure = force * scene.space.cell.axial_length(axis, AXIS) / scene.space.volume
     where = 'axial force'
   else:
     where = 'equilibrate.pressure'
@@ -122,11 +111,13 @@ def check_target(scene, pressure: Optional[float] = None, axis: Optional[int] = 
     raise FoamInputError(f'{where}: must be > 0, got {pressure!r} (foams only push: a foam at '
                          'zero pressure has unjammed, and any larger box would do)')
   if axis is not None:
-    axial_length(scene.space.box, axis)
+    scene.space.cell.axial_length(axis, AXIS)
   return pressure
 
 
-def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
+# noqa: C901 below: ruff counts the search's closures into this function;
+# the three phases (into the range, a bracket, Brent) share its records
+def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,  # noqa: C901
                       axis: Optional[int] = None, force: Optional[float] = None,
                       pressure_tol: float = PRESSURE_TOL, max_relaxations: int = MAX_RELAXATIONS,
                       stop: Optional[Callable[[], Optional[str]]] = None,
@@ -193,7 +184,7 @@ def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
     return PressureState(state, pressure, value, axis, float(np.exp(u)), bool(converged),
                          reason is None, reason, count[0])
 
-  def search():
+  def search():  # noqa: C901 (three phases in order; see relax_at_pressure)
     u, step = 0., FIRST_STEP
     _, ok, value = record(u)
     # a start outside the model's range: grow the box until it is inside

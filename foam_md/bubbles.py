@@ -21,6 +21,7 @@ import numpy as np
 from ase import Atoms
 from ase.constraints import FixAtoms
 
+from foam_md.cell import Cell
 from foam_md.errors import FoamInputError
 
 SYMBOL = 'X'
@@ -64,17 +65,9 @@ def check_bubbles(positions, radii):
 
 def _box_matrix(box):
   """[3, 3] cell matrix (rows are lattice vectors) from a scalar, [3] or [3, 3]."""
-  box = np.asarray(box, dtype=np.float64)
-  if box.ndim < 2:
-    # A scalar is a cube, a [3] vector an orthorhombic box: jax-md's
-    # space.periodic accepts both, so callers may pass its box unchanged.
-    box = np.diag(np.broadcast_to(box, (3,)))
-  if box.shape != (3, 3) or not np.all(np.isfinite(box)):
-    raise FoamInputError(
-        f'box must be a finite scalar, [3] or [3, 3] array, got {box.tolist()}')
-  if abs(np.linalg.det(box)) <= 0.0:
-    raise FoamInputError(f'box {box.tolist()} has zero volume')
-  return box
+  # a scalar is a cube, a [3] vector an orthorhombic box: jax-md's
+  # space.periodic accepts both, so callers may pass its box unchanged
+  return Cell(box).matrix
 
 
 def from_arrays(positions, radii, box=None, fixed=None):

@@ -29,7 +29,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from foam_md.errors import FoamInputError
-from foam_md.walls import Cylinder, _across
+from foam_md.walls import Cylinder, across
 
 # a bond whose phyllotactic count lambda |dz| is farther than this from an
 # integer belongs to no lattice: the column is disordered
@@ -70,7 +70,7 @@ def frame(cylinder: Cylinder):
   """``(center [3], axis [3], e1 [3], e2 [3])``: the axis and two unit
   vectors across it (``e1 x e2 = axis``) of a cylinder."""
   axis = np.asarray(cylinder.axis, float)
-  e1 = _across(axis)
+  e1 = across(axis)
   return np.asarray(cylinder.center, float), axis, e1, np.cross(axis, e1)
 
 
@@ -120,7 +120,10 @@ def _chord(vector, rho):
   return np.hypot(2. * r * np.sin(0.5 * vector[0] / r), vector[1])
 
 
-def identify(positions, pairs, cylinder: Cylinder, period: Optional[float] = None) -> ColumnStructure:
+# noqa: C901 below: one decision list over the column's classes (bamboo,
+# zigzag, helices, line slips), in the order the classification is tried
+def identify(positions, pairs, cylinder: Cylinder,  # noqa: C901
+             period: Optional[float] = None) -> ColumnStructure:
   """The structure of a column of bubbles in ``cylinder``.
 
   Args:
@@ -274,15 +277,6 @@ def random_column(n: int, tube: Cylinder, period: float, radius: float = 1.0, se
 def contact_pairs(records: Sequence[dict]) -> list:
   """``[(i, j)]`` of the bubble pairs of ``contacts`` records that carry force."""
   return [(c['i'], c['j']) for c in records if 'j' in c and c['force'] > 0]
-
-
-def annotate(results: dict) -> dict:
-  """``results`` (a ``results.json`` dictionary, or a sweep point with the
-  scene's keys) with its ``column_structure`` where it has a cylinder."""
-  structure = column_structure(results)
-  if structure is not None:
-    results['column_structure'] = structure
-  return results
 
 
 def uniform_packing(l: int, m: int, n: int, radius: float = 1.0):

@@ -54,8 +54,8 @@ import jax.numpy as jnp
 
 from foam_md import analysis
 from foam_md.errors import FoamInputError
-from foam_md.scene import Scene
-from foam_md.space import make_space, perpendicular_widths
+from foam_md.cell import Cell
+from foam_md.space import make_space
 from foam_md.walls import wall_distances
 
 MODES = ('simple_shear', 'uniaxial', 'compression')
@@ -157,20 +157,6 @@ def deformed(atoms, F):
   return out
 
 
-def narrowest_width(cell) -> float:
-  """The smallest distance between opposite faces of ``cell`` ``[3, 3]`` (rows)."""
-  return float(perpendicular_widths(cell).min())
-
-
-def check_box_width(cell, cutoff: float, where: str) -> None:
-  """A one-line error when a deformed ``cell`` is narrower than twice the
-  interaction range ``cutoff`` (its minimum image would miss contacts)."""
-  width = narrowest_width(cell)
-  if width < 2. * cutoff:
-    raise FoamInputError(f'{where}: the deformed box is too thin: its narrowest width '
-                         f'{width:.4g} is below twice the interaction range {cutoff:.4g}')
-
-
 # -- a scene under a traced deformation ----------------------------------------
 
 @dataclass(frozen=True)
@@ -212,7 +198,8 @@ class State:
   def to_json(self) -> dict:
     """The per-state keys of ``results.json`` of the deformed state (the
     analysis's, the real positions and largest force, the box and ``F``;
-    the runner adds the minimiser's)."""
+    the runner lays them over the minimiser's, whose positions are in the
+    reference box)."""
     out = self.analysis.to_json()
     out.update(positions=self.positions.tolist(), max_force=self.max_force,
                box=self.box.tolist(), deformation_gradient=self.gradient.tolist())
@@ -268,8 +255,7 @@ class Deformable:
     if self.base.uses_neighbor_list and np.linalg.svd(P, compute_uv=False)[-1] < 1. - 1e-12:
       S = self._shrink(F)
       b = self.base
-      self.scene = Scene(b.positions @ S.T, b.radii, b.space.box @ S.T, b.model, b.externals,
-                         ~b.free, b.uses_neighbor_list, b.skin)
+      self.scene = b.replace(positions=b.positions @ S.T, box=b.space.box @ S.T)
       if hasattr(self, 'reference'):
         self.reference = self.reference @ (S @ np.linalg.inv(self.shrink)).T
       self.shrink = S
@@ -284,7 +270,7 @@ class Deformable:
     across a sheared one) and fields (cages, gravity)."""
     F = check_gradient(F, where)
     b = self.base
-    check_box_width(b.space.box @ F.T, b.cutoff, where)
+    Cell(b.space.box @ F.T, where).check_width(b.cutoff, where)
     if b.fields is not None:
       raise FoamInputError(f'{where}: external fields and cages do not follow a deformation of '
                            'the box; remove them')

@@ -38,7 +38,7 @@ import freud
 import numpy as np
 from ase.build import bulk
 
-from foam_md.io.outputs import in_hoomd_box
+from foam_md.cell import Cell
 
 CLASSES = ('fcc', 'hcp', 'bcc', 'disordered', 'surface')
 LATTICES = CLASSES[:3]
@@ -55,7 +55,7 @@ def _freud_system(positions, box):
   free space in a cube three times the centres' span (0 for a periodic box)."""
   positions = np.asarray(positions, dtype=np.float64)
   if box is not None:
-    box6, inside, _, _, _ = in_hoomd_box(positions, np.asarray(box, dtype=np.float64))
+    box6, inside, _, _, _ = Cell(box).in_hoomd_box(positions)
     return freud.box.Box.from_box(box6), inside, 0.
   lo, hi = positions.min(axis=0), positions.max(axis=0)
   span = float(np.linalg.norm(hi - lo))

@@ -34,6 +34,8 @@ from foam_md.schema import Params
 from foam_md.space import make_space
 from foam_md.walls import Boundary, check_box, check_inside
 
+# the neighbour-list skin (jax-md's dr_threshold, R0) unless a scene is given one
+SKIN = 0.2
 # A compiled chunk holds its history (16 bytes a step) and its recorded frames
 # (foam_md.app.limits.FRAME_BYTES a bubble) in memory: at most CHUNK_MAX steps.
 CHUNK_MAX = 10**6
@@ -120,7 +122,7 @@ class Scene:
   """
 
   def __init__(self, positions, radii=1.0, box=None, model=None, externals: Sequence = (),
-               fixed=None, neighbor_list='auto', skin: float = 0.2):
+               fixed=None, neighbor_list='auto', skin: float = SKIN):
     positions, radii = _check_positions(positions, radii)
     self.model = Durian() if model is None else model
     self.externals = tuple(externals)
@@ -138,11 +140,8 @@ class Scene:
       neighbor_list = self.n > ALL_PAIRS_MAX
     self.uses_neighbor_list = bool(neighbor_list)
     self.cutoff = self.model.interaction_range(radii)
-    widths = self.space.perpendicular_widths()
-    if widths is not None and widths.min() < 2. * self.cutoff:
-      raise FoamInputError(
-          f'box too small: its narrowest width {widths.min():.4g} is below twice the '
-          f'interaction range {self.cutoff:.4g}; repeat the cell')
+    if self.space.periodic:
+      self.space.cell.check_width(self.cutoff)
     check_box(self.walls, self.space.box, self.cutoff)
     policy = (NeighborPolicy.for_space(self.space, self.cutoff, skin)
               if self.uses_neighbor_list else None)

@@ -73,11 +73,15 @@ class Params(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         raise FoamInputError(f'{bad[0]}: expected a finite number, got {bad[1]!r}')
 
   @property
+  def tag(self):
+    """The struct's msgspec tag (its ``kind`` or ``name``), None if untagged."""
+    return self.__struct_config__.tag
+
+  @property
   def where(self) -> str:
     """How error messages name this struct: its tag (a config table may
     name itself with a class attribute ``where``)."""
-    tag = msgspec.inspect.type_info(type(self)).tag
-    return f'{type(self).__name__}' if tag is None else f'{tag}'
+    return f'{type(self).__name__}' if self.tag is None else f'{self.tag}'
 
   def replace(self, **changes):
     return msgspec.structs.replace(self, **changes)

@@ -14,7 +14,7 @@ import numpy as np
 import jax.numpy as jnp
 from jax_md import space as jmd_space
 
-from foam_md.errors import FoamInputError
+from foam_md.cell import Cell
 
 
 @dataclass(frozen=True)
@@ -53,20 +53,14 @@ class Space:
       return jnp.asarray(np.diag(self.box))
     return jnp.asarray(self.box.T)
 
+  @property
+  def cell(self) -> Optional[Cell]:
+    """The box as a :class:`~foam_md.cell.Cell` (None in free space)."""
+    return None if self.box is None else Cell(self.box)
+
   def perpendicular_widths(self) -> Optional[np.ndarray]:
-    """:func:`perpendicular_widths` of the box (None in free space)."""
-    return None if self.box is None else perpendicular_widths(self.box)
-
-
-def perpendicular_widths(cell) -> np.ndarray:
-  """Distances between opposite faces of ``cell`` ``[3, 3]`` (rows) ``[3]``
-  (minimum image is exact only for interactions shorter than half of the
-  smallest)."""
-  a, b, c = np.asarray(cell, dtype=np.float64)
-  volume = abs(np.linalg.det(np.stack([a, b, c])))
-  return volume / np.array([np.linalg.norm(np.cross(b, c)),
-                            np.linalg.norm(np.cross(c, a)),
-                            np.linalg.norm(np.cross(a, b))])
+    """:meth:`Cell.widths` of the box (None in free space)."""
+    return None if self.box is None else self.cell.widths()
 
 
 def free_space() -> Space:
@@ -76,17 +70,9 @@ def free_space() -> Space:
 
 def periodic_space(box) -> Space:
   """Periodic space for a box given as side lengths ``[3]`` or a cell ``[3, 3]``."""
-  box = np.asarray(box, dtype=np.float64)
-  if box.shape == (3,):
-    box = np.diag(box)
-  if box.shape != (3, 3) or not np.all(np.isfinite(box)):
-    raise FoamInputError(f'box must be 3 lengths or a 3x3 cell matrix, got {box.tolist()}')
-  if abs(np.linalg.det(box)) < 1e-12:
-    raise FoamInputError(f'box {box.tolist()} has zero volume')
-  orthorhombic = bool(np.allclose(box, np.diag(np.diag(box))))
+  cell = Cell(box)
+  box, orthorhombic = cell.matrix, cell.orthorhombic
   if orthorhombic:
-    if np.any(np.diag(box) <= 0):
-      raise FoamInputError(f'box lengths must be positive, got {np.diag(box).tolist()}')
     displacement, shift = jmd_space.periodic(jnp.asarray(np.diag(box)))
   else:
     displacement, shift = jmd_space.periodic_general(

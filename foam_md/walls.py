@@ -22,6 +22,7 @@ import numpy as np
 import jax.numpy as jnp
 from msgspec import Meta
 
+from foam_md.cell import Cell
 from foam_md.errors import FoamInputError
 from foam_md.schema import Params, check_nonzero
 
@@ -87,8 +88,8 @@ class Cylinder(Boundary, tag='cylinder', tag_field='kind', kw_only=True):
     rho2 = jnp.sum(perp ** 2, axis=1)
     on_axis = rho2 == 0.
     rho = jnp.sqrt(jnp.where(on_axis, 1., rho2))
-    across = jnp.asarray(_across(self.axis), R.dtype)
-    unit = jnp.where(on_axis[:, None], across, perp / rho[:, None])
+    side = jnp.asarray(across(self.axis), R.dtype)
+    unit = jnp.where(on_axis[:, None], side, perp / rho[:, None])
     return jnp.where(on_axis, 0., rho), unit
 
   def surface(self, R):
@@ -100,7 +101,7 @@ class Cylinder(Boundary, tag='cylinder', tag_field='kind', kw_only=True):
             'center': list(self.center)}
 
 
-def _across(axis):
+def across(axis):
   """A unit vector perpendicular to ``axis`` ``[3]`` (numpy)."""
   axis = np.asarray(axis, float)
   helper = np.eye(3)[np.argmin(np.abs(axis))]
@@ -169,7 +170,7 @@ def check_box(walls: Sequence[Boundary], box, cutoff: float) -> None:
       continue
     sides = np.diag(box)
     along = np.flatnonzero(np.isclose(np.abs(wall.axis), 1., rtol=0, atol=1e-12))
-    if not np.allclose(box, np.diag(sides)) or len(along) != 1:
+    if not Cell(box).orthorhombic or len(along) != 1:
       raise FoamInputError(
           f'cylinder {w}: in a periodic box the axis must lie along a side of an '
           f'orthorhombic box, got axis = {list(wall.axis)}')

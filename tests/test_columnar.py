@@ -193,10 +193,14 @@ def test_column_structure_in_results_and_summary(zigzag):
   from foam_md.app.runner import summary_line
   scene, start, _, settings = zigzag
   state = Deformable(scene, start, axis=2, **settings).relax(np.diag([1., 1., 1. / STRETCH]))
-  results = columnar.annotate({**scene.describe(), **state.to_json(), 'converged': True,
-                               'steps': int(state.result.steps)})
+  results = {**scene.describe(), **state.to_json(), 'converged': True,
+             'steps': int(state.result.steps)}
   assert results['walls'][0]['kind'] == 'cylinder'
-  assert results['column_structure']['kind'] == 'zigzag'
-  assert results['column_structure']['density'] == pytest.approx(1. / SPACING, rel=1e-12)
-  assert summary_line(results).endswith(', column zigzag')
-  assert 'column_structure' not in columnar.annotate({'walls': [], 'positions': []})
+  # the runner's compute (the state's own walls) and the reader's (results.json's)
+  structure = columnar.state_structure(state.positions, state.box, scene.walls,
+                                       results['contacts'])
+  assert columnar.column_structure(results) == structure
+  assert structure['kind'] == 'zigzag'
+  assert structure['density'] == pytest.approx(1. / SPACING, rel=1e-12)
+  assert summary_line({**results, 'column_structure': structure}).endswith(', column zigzag')
+  assert columnar.column_structure({'walls': [], 'positions': []}) is None

@@ -168,14 +168,14 @@ repeat = [2, 2, 2]
 @pytest.mark.parametrize('table, message', [
     ('[deform]\ngradient = [[1, 0, 0], [0, 1, 0], [0, 0, -2]]', 'deform.gradient: det F = -2'),
     ('[deform]\ngradient = [[1, 0, 0], [0, 0.5, 0], [0, 0, 1]]',
-     'deform.gradient: the deformed box is too thin'),
+     'deform.gradient: box too small'),
     ('[deform]\nmode = "simple_shear"', 'deform.mode: a strain path needs both'),
     ('[deform]\nmode = "uniaxial"\nplane = "xy"\namplitudes = [0.1]', 'deform.plane: only for'),
     ('[deform]\nmode = "simple_shear"\naxis = "x"\namplitudes = [0.1]', 'deform.axis: only for'),
     ('[deform]\nmode = "compression"\namplitudes = [0.1, 1.0]', 'deform.amplitudes: a compression 1'),
     ('[deform]\nmode = "simple_shear"\nplane = "xx"\namplitudes = [0.1]', 'deform.plane'),
     ('[deform]\nmode = "compression"\namplitudes = [0.1, 0.5]',
-     'deform.amplitudes: at 0.5: the deformed box is too thin'),
+     'deform.amplitudes: at 0.5: box too small'),
     ('[deform]\nmode = "simple_shear"\namplitudes = [0.1]\n[sweep]\nliquid_fraction = [0.2]',
      'deform.mode: a strain path is a sweep of its own'),
 ])

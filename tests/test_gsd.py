@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from foam_md import bubbles
+from foam_md.cell import Cell, hoomd_box, hoomd_lattice
 
 from foam_md.app import cli, config
 
@@ -109,13 +110,13 @@ def test_hoomd_basis_is_upper_triangular_and_orthogonal():
   for cell in CELLS.values():
     if cell is None:
       continue
-    q, lattice = outputs.hoomd_basis(cell)
+    q, lattice = Cell(cell).hoomd_basis()
     np.testing.assert_allclose(q @ q.T, np.eye(3), atol=1e-15)
     np.testing.assert_allclose(cell @ q, lattice, atol=1e-14)
     assert lattice[0, 1] == lattice[0, 2] == lattice[1, 2] == 0
     assert (np.diag(lattice) > 0).all()
     assert np.sign(np.linalg.det(q)) == np.sign(np.linalg.det(cell))
-    np.testing.assert_allclose(outputs.hoomd_lattice(outputs.hoomd_box(lattice)), lattice,
+    np.testing.assert_allclose(hoomd_lattice(hoomd_box(lattice)), lattice,
                                atol=1e-14)
 
 

@@ -85,7 +85,7 @@ def test_trajectory_without_results_draws_spheres(run_dir, tmp_path):
   alone.mkdir()
   shutil.copy(run_dir / 'trajectory.extxyz', alone)
   scene = render.load_scene(alone / 'trajectory.extxyz')
-  assert scene['model'] == 'durian' and scene['contacts'] == []
+  assert scene['model'] is None and scene['contacts'] == []
   np.testing.assert_array_equal(scene['fixed'], [False, False, True])
   assert_picture(render.render_path(alone / 'trajectory.extxyz', tmp_path / 'spheres.png',
                                     backend='matplotlib', size=(300, 300)))

@@ -179,18 +179,27 @@ def test_zero_force_contacts_are_ignored():
   assert not np.any(info['face_facet'] == 1)
 
 
+F = 0.3
+X = physics.single_contact_displacement(F)
+
+
 def pair_results(model='morse_witten'):
-  f = 0.3
-  x = physics.single_contact_displacement(f)
+  """Two bubbles pressed together and one on a wall; a Durian run's contacts
+  carry no facet data (x_i, x_j)."""
+  f, x = F, X
+  facets = model != 'durian'
   return {
       'model': model, 'n_bubbles': 3,
       'positions': [[0, 0, -(1 + x)], [4, 0, -(1 + x)], [4, 0, 1 + x]],
       'radii': [1.0, 1.0, 1.0], 'box': None, 'fixed': [False, False, True],
       'walls': [{'normal': [0, 0, -1], 'offset': 0.0}],
       'contacts': [
-          {'i': 0, 'wall': 0, 'force': f, 'overlap': -x, 'direction': [0, 0, 1], 'x_i': x},
-          {'i': 1, 'j': 2, 'force': f, 'overlap': -2 * x, 'direction': [0, 0, 1], 'x_i': x, 'x_j': x},
-          {'i': 0, 'j': 1, 'force': 0.0, 'overlap': -2.0, 'direction': [1, 0, 0], 'x_i': 0.0, 'x_j': 0.0},
+          {'i': 0, 'wall': 0, 'force': f, 'overlap': -x, 'direction': [0, 0, 1],
+           **({'x_i': x} if facets else {})},
+          {'i': 1, 'j': 2, 'force': f, 'overlap': -2 * x, 'direction': [0, 0, 1],
+           **({'x_i': x, 'x_j': x} if facets else {})},
+          {'i': 0, 'j': 1, 'force': 0.0, 'overlap': -2.0, 'direction': [1, 0, 0],
+           **({'x_i': 0.0, 'x_j': 0.0} if facets else {})},
       ],
   }
 
@@ -204,11 +213,20 @@ def test_scene_meshes_names_shapes_and_fixed():
   for mesh in meshes:
     facet = mesh.vertices[np.unique(mesh.faces[mesh.face_attributes['facet'] >= 0])]
     assert len(facet) and np.abs(facet[:, 2]).max() < 1e-9
-  # Without x the displacements come from the forces: the same here.
-  for contact in results['contacts']:
-    contact.pop('x_i'), contact.pop('x_j', None)
-  for given, computed in zip(meshes, shapes.scene_meshes(results, subdivisions=3)):
-    np.testing.assert_allclose(computed.vertices, given.vertices, atol=1e-9)
+  # Without facet data x the displacements come from the forces: the same here.
+  for mesh, (position, contacts) in zip(meshes, [
+      ([0, 0, -(1 + X)], [[0, 0, 1]]), ([4, 0, -(1 + X)], [[0, 0, 1]]),
+      ([4, 0, 1 + X], [[0, 0, -1]])]):
+    computed, _ = shapes.bubble_mesh(position, 1.0, np.array(contacts, float), np.array([F]),
+                                     None, 3)
+    np.testing.assert_allclose(computed.vertices, mesh.vertices, atol=1e-9)
+
+
+def test_a_model_of_any_name_draws_as_its_contacts_say():
+  # the meshes follow the contacts' facet data, not the model's name
+  for given, own in zip(shapes.scene_meshes(pair_results(), subdivisions=2),
+                        shapes.scene_meshes(pair_results('my_model'), subdivisions=2)):
+    np.testing.assert_array_equal(own.vertices, given.vertices)
 
 
 def test_durian_bubbles_are_spheres():
@@ -291,8 +309,6 @@ def test_bad_results():
   del results['radii']
   with pytest.raises(FoamInputError, match="missing key 'radii'"):
     shapes.scene_meshes(results)
-  with pytest.raises(FoamInputError, match='unknown model'):
-    shapes.scene_meshes({**pair_results(), 'model': 'voronoi'})
   bad = pair_results()
   bad['contacts'][1]['j'] = 7
   with pytest.raises(FoamInputError, match='contact 1 names a bubble outside'):

@@ -31,6 +31,7 @@ from msgspec import Meta
 from foam_md import barostat, bubbles, deform, scene, structures
 
 from foam_md.app import limits
+from foam_md.cell import Cell
 
 from foam_md.io import outputs
 from foam_md.errors import FoamInputError
@@ -82,7 +83,7 @@ class Structure(Params, tag_field='kind', kw_only=True):
   @property
   def kind(self) -> str:
     """The table's ``kind`` (its msgspec tag)."""
-    return self.__struct_config__.tag
+    return self.tag
 
   def _check_radius_count(self, n: int) -> None:
     if isinstance(self.radii, list) and len(self.radii) != n:
@@ -139,12 +140,8 @@ class Positions(Structure, tag='positions', kw_only=True):
     super().__post_init__()
     if self.box is not None and len({isinstance(b, tuple) for b in self.box}) > 1:
       raise FoamInputError(f'structure.box: expected 3 lengths or a 3x3 matrix, got {self.box!r}')
-    if self.box is not None and not isinstance(self.box[0], tuple):
-      if min(self.box) <= 0:
-        raise FoamInputError(f'structure.box: sides must be > 0, got {list(self.box)!r}')
-    elif self.box is not None and not abs(np.linalg.det(np.asarray(self.box))) > 0:
-      raise FoamInputError(f'structure.box: the cell {[list(b) for b in self.box]!r} has '
-                           'zero volume (its rows must be independent)')
+    if self.box is not None:
+      Cell(self.box, 'structure.box')
     self._check_radius_count(len(self.positions))
 
   def bubble_estimate(self):
@@ -295,7 +292,7 @@ class Equilibrate(scene.Equilibrate, kw_only=True):
       ``pressure``; pressure_tol: relative tolerance on the pressure.
   """
   neighbor_list: Auto = 'auto'
-  skin: Positive = 0.2
+  skin: Positive = scene.SKIN
   float32: bool = False
   prerelax: Auto = 'auto'
   pressure: Optional[Positive] = None
@@ -435,26 +432,39 @@ class Config(Params, kw_only=True):
     super().__post_init__()
     if isinstance(self.external, Params):
       msgspec.structs.force_setattr(self, 'external', (self.external,))
+    self._check_sweep()
+    self._check_modes()
+    self._check_limits()
+
+  def _check_sweep(self) -> None:
+    """The structure and externals a ``[sweep]`` varies must be there."""
     s, sweep = self.structure, self.sweep
     if sweep.liquid_fraction is not None:
-      if getattr(s, 'spacing', None) is not None:
-        raise FoamInputError('structure.spacing: give either spacing or liquid_fraction, not both')
       if not s.varies_liquid_fraction:
         raise FoamInputError(f'sweep.liquid_fraction: kind "{s.kind}" has no liquid fraction to '
                              'vary (use a cluster, a crystal or a random packing)')
+      # the structure's own rules at a point of the sweep (spacing xor liquid_fraction)
+      msgspec.structs.replace(s, liquid_fraction=sweep.liquid_fraction[0])
     elif s.needs_liquid_fraction and s.liquid_fraction is None:
       raise FoamInputError(f'structure.liquid_fraction: missing (needed for kind = "{s.kind}")')
     if sweep.r0 is not None and not any(isinstance(e, HarmonicCage) for e in self.external):
       raise FoamInputError('sweep.r0: needs an [[external]] of kind "harmonic_cage"')
     if sweep.seed is not None and not isinstance(s, Random):
       raise FoamInputError(f'sweep.seed: kind "{s.kind}" has no seed to vary (use kind = "random")')
+
+  def _check_modes(self) -> None:
+    """At most one run mode: a sweep, a strain path or a pressure."""
+    sweep, eq = self.sweep, self.equilibrate
     if self.deform.mode is not None and sweep.parameter is not None:
       raise FoamInputError('deform.mode: a strain path is a sweep of its own; remove [sweep]')
-    if self.equilibrate.pressure is not None and (sweep.parameter or self.deform.mode):
+    if eq.pressure is not None and (sweep.parameter or self.deform.mode):
       raise FoamInputError('equilibrate.pressure: not with a [sweep] or a deform.mode path')
-    if self.equilibrate.pressure is None and self.equilibrate.pressure_axis is not None:
+    if eq.pressure is None and eq.pressure_axis is not None:
       raise FoamInputError('equilibrate.pressure_axis: needs equilibrate.pressure')
-    data = msgspec.to_builtins(self)
+
+  def _check_limits(self) -> None:
+    """Magnitudes a run can represent, and a size that fits (:mod:`foam_md.app.limits`)."""
+    s, data = self.structure, self.to_dict()
     for table in ('model', 'structure', 'external', 'equilibrate', 'sweep', 'output', 'deform'):
       limits.check_magnitudes(data[table], table, table)
     radii = s.radii if isinstance(s.radii, list) else [s.radii]

@@ -34,6 +34,7 @@ import numpy as np
 from foam_md import barostat, bubbles, deform, mechanics, precision
 from foam_md.app.config import Config, File, Random, Sweep
 from foam_md.app.limits import check_size
+from foam_md.cell import Cell
 from foam_md.equilibrate import History, Result
 from foam_md.errors import FoamInputError
 from foam_md.io import outputs
@@ -62,9 +63,9 @@ def build_scene(cfg: Config, liquid_fraction: Optional[float] = None,
                'structure.path')
   if cfg.deform.gradient is not None:
     atoms = deform.deformed(atoms, cfg.deform.gradient)
-    if atoms.pbc.any():
-      deform.check_box_width(np.asarray(atoms.cell), cfg.model.interaction_range(
-          bubbles.to_arrays(atoms)[1]), 'deform.gradient')
+    if atoms.pbc.any():  # the scene checks it too, but names no key
+      Cell(atoms.cell[:], 'deform.gradient').check_width(
+          cfg.model.interaction_range(atoms.arrays['radius']), 'deform.gradient')
   eq = cfg.equilibrate
   fixed = {} if cfg.structure.fixed is None else {'fixed': cfg.structure.fixed}
   return Scene.from_atoms(atoms, model=cfg.model, externals=cfg.external,

@@ -42,7 +42,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Optional
 
-import msgspec
 import numpy as np
 
 from foam_md import bubbles

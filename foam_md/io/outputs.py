@@ -58,14 +58,16 @@ from ase import Atoms
 from ase.calculators.singlepoint import SinglePointCalculator
 
 from foam_md import deform
+from foam_md.cell import Cell, hoomd_lattice
 from foam_md.errors import FoamInputError
 
 # what a run writes, and the plots `foam-md plot` adds (a rerun replaces them all)
 RUN_FILES = ('results.json', 'history.csv', 'trajectory.extxyz', 'trajectory.gsd', 'sweep.csv',
              'convergence.png', 'structure.png', 'summary.png', 'order.png',
              'stress_strain.png')
-# the trajectory formats, by file extension
+# the trajectory formats a run writes, by file extension; read, also .xyz
 TRAJECTORY_FORMATS = {'.extxyz': 'extxyz', '.gsd': 'gsd'}
+READ_FORMATS = {**TRAJECTORY_FORMATS, '.xyz': 'extxyz'}
 DEFAULT_TRAJECTORY = 'trajectory.extxyz'
 # particles/types of a GSD trajectory: typeid 1 marks a fixed bubble
 GSD_TYPES = ('free', 'fixed')
@@ -92,11 +94,9 @@ def trajectory_file(value) -> Optional[str]:
 def trajectory_format(path) -> str:
   """``'extxyz'`` or ``'gsd'``: the format of a trajectory file, by its extension."""
   suffix = Path(path).suffix.lower()
-  if suffix == '.xyz':
-    return 'extxyz'
-  if suffix not in TRAJECTORY_FORMATS:
+  if suffix not in READ_FORMATS:
     raise FoamInputError(f'{path}: not a trajectory (.extxyz or .gsd)')
-  return TRAJECTORY_FORMATS[suffix]
+  return READ_FORMATS[suffix]
 
 
 def prepare_run_dir(path, overwrite=False, files=()) -> Path:
@@ -289,44 +289,6 @@ class TrajectoryWriter:
 
 # -- GSD: HOOMD's box and frame ------------------------------------------------
 
-def hoomd_basis(cell):
-  """``(Q [3, 3], lattice [3, 3])`` of an ASE cell (rows the lattice
-  vectors): ``lattice = cell @ Q`` has HOOMD's form, rows (Lx, 0, 0),
-  (xy Ly, Ly, 0), (xz Lz, yz Lz, Lz) with Lx, Ly, Lz > 0, and ``Q`` is
-  orthogonal (a rotation, or a reflection for a left-handed cell)."""
-  cell = np.asarray(cell, dtype=np.float64)
-  q, r = np.linalg.qr(cell.T)  # cell.T = q r: columns of r are the vectors in q's frame
-  signs = np.where(np.diag(r) < 0, -1., 1.)
-  return q * signs, (signs[:, None] * r).T
-
-
-def hoomd_box(lattice) -> np.ndarray:
-  """HOOMD's ``[Lx, Ly, Lz, xy, xz, yz]`` of a lattice in HOOMD's form."""
-  L = np.asarray(lattice)
-  return np.array([L[0, 0], L[1, 1], L[2, 2], L[1, 0] / L[1, 1], L[2, 0] / L[2, 2],
-                   L[2, 1] / L[2, 2]])
-
-
-def hoomd_lattice(box) -> np.ndarray:
-  """Lattice vectors ``[3, 3]`` (rows) of HOOMD's ``[Lx, Ly, Lz, xy, xz, yz]``."""
-  lx, ly, lz, xy, xz, yz = np.asarray(box, dtype=np.float64)
-  return np.array([[lx, 0., 0.], [xy * ly, ly, 0.], [xz * lz, yz * lz, lz]])
-
-
-def in_hoomd_box(positions, cell):
-  """Positions ``[n, 3]`` in a periodic ``cell`` (ASE's, rows the lattice
-  vectors) as HOOMD places them: ``(box [6], inside [n, 3], image [n, 3],
-  Q, origin [3])`` with ``inside = (positions - origin) @ Q - image @
-  lattice`` in the box centred on 0 (:func:`hoomd_basis`; ``origin`` the
-  cell's centre, ``image`` integers)."""
-  cell = np.asarray(cell, dtype=np.float64)
-  q, lattice = hoomd_basis(cell)
-  origin = 0.5 * cell.sum(axis=0)
-  inside = (np.asarray(positions, dtype=np.float64) - origin) @ q
-  image = np.floor(inside @ np.linalg.inv(lattice) + 0.5)
-  return hoomd_box(lattice), inside - image @ lattice, image, q, origin
-
-
 def gsd_chunks(atoms) -> dict:
   """The GSD chunks (``'particles/position'``: array, ...) of one frame of
   bubbles: ``Atoms`` with ``radius`` (and ``fixed``) arrays, ``info['step']``
@@ -336,7 +298,7 @@ def gsd_chunks(atoms) -> dict:
   fixed = np.asarray(atoms.arrays.get('fixed', np.zeros(len(atoms), bool)), bool)
   if atoms.pbc.any():
     cell = np.asarray(atoms.cell.array, dtype=np.float64)
-    box, inside, image, q, origin = in_hoomd_box(positions, cell)
+    box, inside, image, q, origin = Cell(cell).in_hoomd_box(positions)
   else:
     # the box that just encloses the spheres, centred on them
     cell, q = np.zeros((3, 3)), np.eye(3)
@@ -422,7 +384,7 @@ def _gsd_atoms(trajectory, k, path):
   if 'foam_md/cell' in log:
     cell, origin = np.asarray(log['foam_md/cell']), np.asarray(log['foam_md/origin'])
     periodic = bool(np.any(cell))
-    q, lattice = hoomd_basis(cell) if periodic else (np.eye(3), None)
+    q, lattice = Cell(cell).hoomd_basis() if periodic else (np.eye(3), None)
   else:  # another program's file: HOOMD's frame, the box's corner at the origin
     lattice = hoomd_lattice(frame.configuration.box)
     cell, q, origin, periodic = lattice, np.eye(3), 0.5 * lattice.sum(axis=0), True

@@ -38,8 +38,9 @@ from matplotlib.image import imsave
 from matplotlib.patches import Circle
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
+from foam_md.cell import Cell
 from foam_md.errors import FoamInputError
-from foam_md.io.outputs import read_trajectory
+from foam_md.io.outputs import READ_FORMATS, read_trajectory
 from foam_md.viz.shapes import scene_meshes, tube_meshes
 
 FREE_COLOUR = '#6fa8dc'
@@ -161,10 +162,10 @@ def load_scene(source):
   suffix = path.suffix.lower()
   if suffix == '.json':
     return _read_results(path)
-  if suffix not in ('.extxyz', '.xyz', '.gsd'):
+  if suffix not in READ_FORMATS:
     raise FoamInputError(f'{path}: not a results.json or trajectory (.extxyz, .gsd)')
   frame = read_frame(path, -1)
-  scene = {'model': 'durian', 'contacts': [], 'walls': [], **frame}
+  scene = {'model': None, 'contacts': [], 'walls': [], **frame}  # spheres: no facet data
   beside = path.with_name('results.json')
   if beside.is_file():
     results = _read_results(beside)
@@ -311,8 +312,7 @@ def _square(normal, offset, centre, size):
 
 def _box_edges(box):
   """[12, 2, 3] edges of the cell spanned by the rows of box."""
-  a = np.asarray(box, dtype=float)
-  corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) @ a
+  corners = Cell(box).corners()
   pairs = [(p, q) for p in range(8) for q in range(p + 1, 8) if bin(p ^ q).count('1') == 1]
   return corners[np.array(pairs)]
 

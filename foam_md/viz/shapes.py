@@ -53,8 +53,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from foam_md.cell import Cell
 from foam_md.errors import FoamInputError
 from foam_md.physics import green, green_slope, single_contact_displacement
+from foam_md.walls import across
 
 # A snapped triangle must keep this fraction of its spherical orientation.
 _MIN_ORIENTATION = 0.2
@@ -331,22 +333,24 @@ def _fit_volume(dirs, faces, label, planes, heights, directions, forces, radius,
 def scene_meshes(results, subdivisions=4, capped=True):
   """One mesh per bubble of a results.json dictionary, in bubble order.
 
-  Durian bubbles are spheres; Morse-Witten bubbles get the shapes of
-  `bubble_mesh` from the contacts (zero-force contacts ignored; x_i / x_j from
-  the contacts when every contact of a bubble has them, else computed).
+  A bubble is flattened where its contacts carry facet data, the facet
+  displacement ``x_i`` / ``x_j`` a model reports (Morse-Witten's; zero-force
+  contacts ignored), into the shapes of `bubble_mesh`; a model that reports
+  none (Durian, a user's own soft spheres) draws spheres. No model is
+  named here: a user's own model draws as its contacts say.
   Each mesh has metadata 'name' ('bubble_<i>'), 'fixed', 'volume_correction'
   and the face attribute 'facet' (see `bubble_mesh`'s 'face_facet').
   """
-  model, positions, radii, fixed = _scene(results)
+  positions, radii, fixed = _scene(results)
   touching = [[] for _ in radii]
-  if model == 'morse_witten':
-    for k, contact in enumerate(_list(results, 'contacts')):
-      i, j, direction, force, x_i, x_j = _contact(contact, k, len(radii))
-      if force <= 0:
-        continue
+  for k, contact in enumerate(_list(results, 'contacts')):
+    i, j, direction, force, x_i, x_j = _contact(contact, k, len(radii))
+    if force <= 0:
+      continue
+    if x_i is not None:
       touching[i].append((direction, force, x_i))
-      if j is not None:
-        touching[j].append((-direction, force, x_j))
+    if j is not None and x_j is not None:
+      touching[j].append((-direction, force, x_j))
   meshes = []
   for i, (position, radius, contacts) in enumerate(zip(positions, radii, touching)):
     directions = np.array([c[0] for c in contacts]).reshape(-1, 3)
@@ -369,7 +373,7 @@ def tube_meshes(results, sections=64):
   (``walls`` entries of kind 'cylinder'), named 'cylinder_<k>' (k: the wall's
   index). A tube spans the periodic box along its axis, or the bubbles' extent
   along it (plus a radius at each end) in free space."""
-  _, positions, radii, _ = _scene(results)
+  positions, radii, _ = _scene(results)
   meshes = []
   for k, wall in enumerate(_list(results, 'walls')):
     if not isinstance(wall, dict) or wall.get('kind') != 'cylinder':
@@ -385,11 +389,9 @@ def tube_meshes(results, sections=64):
     lo, hi = t.min() - radii.max(), t.max() + radii.max()
     box = results.get('box')
     if box is not None:
-      corners = np.array([[i, j, l] for i in (0, 1) for j in (0, 1) for l in (0, 1)]) @ np.asarray(box, float)
-      t = (corners - center) @ axis
+      t = (Cell(box).corners() - center) @ axis
       lo, hi = t.min(), t.max()
-    a = np.cross(axis, np.eye(3)[np.argmin(np.abs(axis))])
-    a /= np.linalg.norm(a)
+    a = across(axis)
     b = np.cross(axis, a)
     phi = 2. * np.pi * np.arange(sections) / sections
     ring = radius * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
@@ -437,19 +439,16 @@ def export_scene(results, path, overwrite=False, **kw):
 
 
 def _scene(results):
-  """(model, positions [n, 3], radii [n], fixed [n]) of a results dictionary."""
+  """(positions [n, 3], radii [n], fixed [n]) of a results dictionary."""
   if not isinstance(results, dict):
     raise FoamInputError(f'results must be a dictionary as in results.json, got {type(results).__name__}')
-  model = results.get('model')
-  if model not in ('durian', 'morse_witten'):
-    raise FoamInputError(f"results: unknown model {model!r}; expected 'durian' or 'morse_witten'")
   radii = _array(_key(results, 'radii'), 'radii', (-1,))
   positions = _array(_key(results, 'positions'), 'positions', (len(radii), 3))
   fixed = results.get('fixed')
   fixed = np.zeros(len(radii), dtype=bool) if fixed is None else fixed
   if len(fixed) != len(radii):
     raise FoamInputError(f"results: 'fixed' has {len(fixed)} entries for {len(radii)} bubbles")
-  return model, positions, radii, np.asarray(fixed, dtype=bool)
+  return positions, radii, np.asarray(fixed, dtype=bool)
 
 
 def _contact(contact, k, n):
