@@ -28,6 +28,13 @@ from foam_md.errors import FoamInputError
 from foam_md.interaction import Interaction
 
 METHODS = ('fire', 'descent', 'overdamped')
+# without a model's default_dt: FIRE's first step and the overdamped time
+# step; FIRE's largest step is DT_MAX times its first (the models choose dt
+# with that factor in mind: foam_md.models.MorseWitten.default_dt); the
+# descent factor
+DT = 0.1
+DT_MAX = 4
+STEP = 0.1
 
 
 @dataclasses.dataclass
@@ -109,7 +116,7 @@ def stepper(method: Method, force_fn: Callable):
   return fresh, step
 
 
-def descent(shift_fn: Callable, radii, step: float = 0.1, max_move: float = 0.1) -> Method:
+def descent(shift_fn: Callable, radii, step: float = STEP, max_move: float = 0.1) -> Method:
   """Simultaneous steepest descent: each bubble moves by ``step F_i``, at
   most ``max_move R_i`` (the original study's cap is 0.1 R)."""
   cap = max_move * jnp.asarray(radii)[:, None]
@@ -121,13 +128,13 @@ def descent(shift_fn: Callable, radii, step: float = 0.1, max_move: float = 0.1)
   return Method(DescentState, move, lambda d, R, F: DescentState(R, F))
 
 
-def overdamped(shift_fn: Callable, radii, dt: float = 0.1, gamma: float = 1.0) -> Method:
+def overdamped(shift_fn: Callable, radii, dt: float = DT, gamma: float = 1.0) -> Method:
   """Zero-temperature overdamped dynamics: the uncapped gradient step
   ``dr = (dt / gamma) F``."""
   return descent(shift_fn, radii, step=dt / gamma, max_move=np.inf)
 
 
-def fire(shift_fn: Callable, dt_start: float = 0.1, dt_max: float = 0.4, n_min: int = 5,
+def fire(shift_fn: Callable, dt_start: float = DT, dt_max: float = DT_MAX * DT, n_min: int = 5,
          f_inc: float = 1.1, f_dec: float = 0.5, alpha_start: float = 0.1,
          f_alpha: float = 0.99) -> Method:
   """jax-md's FIRE (``minimize.fire_descent``, same parameters), split
@@ -169,12 +176,13 @@ def method(name: str, shift_fn: Callable, radii, dt: Optional[float] = None,
   """The :class:`Method` of a name (``dt``: FIRE's initial step, with
   ``dt_max = 4 dt``, or the overdamped time step; ``step``: the descent
   factor)."""
+  dt, step = DT if dt is None else dt, STEP if step is None else step
   if name == 'fire':
-    return fire(shift_fn, dt_start=dt or 0.1, dt_max=4 * (dt or 0.1))
+    return fire(shift_fn, dt_start=dt, dt_max=DT_MAX * dt)
   if name == 'descent':
-    return descent(shift_fn, radii, step=step or 0.1)
+    return descent(shift_fn, radii, step=step)
   if name == 'overdamped':
-    return overdamped(shift_fn, radii, dt=dt or 0.1)
+    return overdamped(shift_fn, radii, dt=dt)
   raise FoamInputError(f"unknown equilibration method {name!r}; use one of {', '.join(METHODS)}")
 
 

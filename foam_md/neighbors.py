@@ -30,6 +30,12 @@ from scipy.spatial import cKDTree
 ALL_PAIRS_MAX = 64
 
 
+def wanted(n: int, setting) -> bool:
+  """Whether a scene of ``n`` bubbles uses a neighbour list for its
+  ``neighbor_list`` setting (True, False or ``'auto'``)."""
+  return n > ALL_PAIRS_MAX if setting == 'auto' else bool(setting)
+
+
 @dataclass(frozen=True)
 class NeighborPolicy:
   """How a scene's neighbour lists are made: jax-md ``OrderedSparse`` lists

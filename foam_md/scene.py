@@ -29,7 +29,8 @@ from foam_md.observers import Observer
 from foam_md.errors import FoamInputError
 from foam_md.interaction import combine, energy_function
 from foam_md.models import Durian
-from foam_md.neighbors import ALL_PAIRS_MAX, ListKeeper, NeighborPolicy
+from foam_md import neighbors
+from foam_md.neighbors import ListKeeper, NeighborPolicy
 from foam_md.schema import Params
 from foam_md.space import make_space
 from foam_md.walls import Boundary, check_box, check_inside
@@ -136,9 +137,7 @@ class Scene:
     self.free = _free_mask(fixed, positions, radii)
     self.positions, self.radii, self.n = positions, radii, len(positions)
     self.skin = skin
-    if neighbor_list == 'auto':
-      neighbor_list = self.n > ALL_PAIRS_MAX
-    self.uses_neighbor_list = bool(neighbor_list)
+    self.uses_neighbor_list = neighbors.wanted(self.n, neighbor_list)
     self.cutoff = self.model.interaction_range(radii)
     if self.space.periodic:
       self.space.cell.check_width(self.cutoff)

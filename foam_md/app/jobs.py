@@ -21,8 +21,36 @@ The driver applies the same per-state computes (:data:`foam_md.app.runner.COMPUT
 the analysis, ``structure_order``, ``column_structure``, ``moduli``) to
 every point a job yields, writes its trajectory frame with the run's one
 writer, and logs its summary line, so every mode gets the same outputs.
-A new mode (a flow job of a ``[flow]`` table) is one more subclass that
-says when it is wanted and yields its states.
+A new mode is one more subclass that says when it is wanted and yields
+its states, placed in :data:`foam_md.app.runner.JOBS` before the modes it
+overrides. A flow job of a ``[flow]`` table (``Config.flow``, a ``Flow``
+struct) would read::
+
+    class Flow(Job):
+      label = 'time'                      # the key of its rows (None: one state)
+
+      @classmethod
+      def wanted(cls, cfg, dask):
+        return cfg.flow is not None
+
+      def check(self):                    # every refusal, nothing written yet
+        self.scene = self._scene(self.cfg)
+
+      def states(self, run):              # run.observers: the interrupt's
+        self.records = []
+        for record in flow.run(self.scene, self._start(self.scene, run), self.cfg.flow,
+                               observers=run.observers):
+          self.records.append(record)
+          yield Point(self.scene, record.result, {'time': record.time})
+
+      def finish(self, run, points, rows):
+        outputs.write_flow(run.out / 'flow.csv', self.records)
+        results, history = super().finish(run, points, rows)
+        results['flow'] = flow.summary(self.records)
+        return results, history
+
+(a state that is not a minimiser's ``Result`` comes in a :class:`Point`
+subclass whose :meth:`Point.result_keys` says how it was reached).
 """
 import functools
 from dataclasses import dataclass
@@ -139,6 +167,11 @@ class Point:
   @property
   def history(self) -> History:
     return self.result.history
+
+  def result_keys(self) -> dict:
+    """The keys of how the state was reached (:func:`minimiser_keys`; a job
+    whose states come from another integrator, a flow, says its own)."""
+    return minimiser_keys(self.result)
 
   def describe(self) -> dict:
     """The scene's static ``results.json`` keys."""

@@ -7,7 +7,7 @@ a one-line error naming its key instead of a NaN, a traceback or an abort.
 import math
 
 from foam_md.errors import FoamInputError
-from foam_md.neighbors import ALL_PAIRS_MAX
+from foam_md import neighbors
 
 # Representable ranges, so that no sum, difference or product a run forms
 # (k r^2, Bo R^3, |R_i - R_j|^2) overflows float64, or float32 for forces of
@@ -71,7 +71,7 @@ def check_size(cfg, n: int, box_sides, key: str) -> None:
                          'bubbles fit in memory')
   memory = n * cfg.model.bytes_per_bubble
   eq = cfg.equilibrate
-  listed = eq.neighbor_list is True or (eq.neighbor_list == 'auto' and n > ALL_PAIRS_MAX)
+  listed = neighbors.wanted(n, eq.neighbor_list)
   if not listed:
     memory += n * n * PAIR_BYTES
   elif box_sides is not None:

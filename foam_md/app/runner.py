@@ -29,8 +29,7 @@ import numpy as np
 from foam_md import columnar, mechanics, order
 from foam_md.app import tasks
 from foam_md.app.config import Config
-from foam_md.app.jobs import (Batch, Point, Pressure, Run, SerialSweep, Single, StrainPath,
-                              minimiser_keys)
+from foam_md.app.jobs import Batch, Point, Pressure, Run, SerialSweep, Single, StrainPath
 from foam_md.errors import FoamInputError
 from foam_md.io import outputs
 from foam_md.observers import Observer
@@ -80,9 +79,10 @@ class Interrupt:
 # -- the per-state computes: compute(point, row) adds its keys to the row ------
 
 def state_keys(point: Point, row: dict) -> None:
-  """The minimiser's keys and the analysis (for a deformed state the real
-  positions, largest force, box and deformation gradient)."""
-  row.update(minimiser_keys(point.result))
+  """How the state was reached (the minimiser's keys) and the analysis (for
+  a deformed state the real positions, largest force, box and deformation
+  gradient)."""
+  row.update(point.result_keys())
   row.update(point.state.to_json() if point.state is not None else point.analysis.to_json())
 
 
