@@ -11,7 +11,9 @@ force ``f`` on a box of length ``L`` along the axis, since ``dE/dL = -A
 stress_aa`` with the cross-section ``A = V / L`` (which axial scaling keeps).
 
 Why a search of its own rather than jax-md's box FIRE
-(``minimize.fire_descent`` on ``NPTBox`` style states): the Morse-Witten
+(``minimize.fire_descent_box``, whose box is a deformation of a reference
+box as :class:`~foam_md.deform.Deformable`'s is, its ``mask`` this module's
+``axis``): the Morse-Witten
 energy carries a contact solve and a range of validity that the scene's
 minimiser already handles (overflow regrowth, range checks), and a
 bracketing root search on ``log s`` (SciPy's ``brentq``) converges to round-off
@@ -115,9 +117,11 @@ def check_target(scene, pressure: Optional[float] = None, axis: Optional[int] = 
   return pressure
 
 
-# noqa: C901 below: ruff counts the search's closures into this function;
-# the three phases (into the range, a bracket, Brent) share its records
-def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,  # noqa: C901
+class Stopped(Exception):
+  """A stop requested between two relaxations (its reason)."""
+
+
+def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
                       axis: Optional[int] = None, force: Optional[float] = None,
                       pressure_tol: float = PRESSURE_TOL, max_relaxations: int = MAX_RELAXATIONS,
                       stop: Optional[Callable[[], Optional[str]]] = None,
@@ -137,120 +141,148 @@ def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,  
     stop: called after each relaxation; a returned reason (an interrupt)
       ends the search at the best state so far, not converged.
     equilibrate: :meth:`~foam_md.scene.Scene.equilibrate` arguments of
-      every relaxation (``force_tol``, ``max_steps``, ``method``, ...).
+      every relaxation (``settings``, ``force_tol``, ``max_steps``, ...).
 
   Returns:
     a :class:`PressureState`.
   """
   pressure = check_target(scene, pressure, axis, force)
-  body = Deformable(scene, positions, axis=axis, **equilibrate)
-  count = [0]
+  search = PressureSearch(Deformable(scene, positions, axis=axis, **equilibrate), pressure,
+                          axis, pressure_tol, max_relaxations, stop)
+  try:
+    return search.run()
+  except Stopped as stopped:
+    return dataclasses.replace(search.outcome(search.best()), converged=False,
+                               stop_reason=str(stopped))
 
-  def relax(u):
-    if count[0] >= max_relaxations:
-      raise FoamInputError(f'equilibrate.pressure: no pressure {pressure:g} within '
-                           f'{max_relaxations} relaxations of the box')
-    count[0] += 1
-    last = body.reference
-    state = body.relax(_gradient(np.exp(u), axis))
+
+class PressureSearch:
+  """The search of :func:`relax_at_pressure` in ``u = log s``, in three
+  phases: into the model's range (:meth:`enter_range`), a bracket of the
+  target (:meth:`bracket`), Brent's method in it (:meth:`refine`). Its
+  :attr:`records` map each ``u`` relaxed to ``(state, ok, value)``, the
+  last recorded last; ``ok``: valid and not stopped; ``value``: the
+  pressure (or axial stress) reached."""
+
+  def __init__(self, body: Deformable, target: float, axis: Optional[int], tol: float,
+               max_relaxations: int, stop: Optional[Callable[[], Optional[str]]]):
+    self.body, self.target, self.axis, self.tol = body, target, axis, tol
+    self.max_relaxations, self.stop = max_relaxations, stop
+    self.records, self.relaxations = {}, 0
+
+  def done(self, value: float) -> bool:
+    return abs(value - self.target) <= self.tol * self.target
+
+  def record(self, u: float):
+    """Relax at the scale ``exp(u)`` from the last good state; its record."""
+    if self.relaxations >= self.max_relaxations:
+      raise FoamInputError(f'equilibrate.pressure: no pressure {self.target:g} within '
+                           f'{self.max_relaxations} relaxations of the box')
+    self.relaxations += 1
+    last = self.body.reference
+    state = self.body.relax(_gradient(np.exp(u), self.axis))
     ok = state.analysis.valid and state.result.stop_reason is None
     if not ok:
-      body.reference = last  # the next relaxation starts from the last good state
-    value = state.pressure if axis is None else float(state.stress[axis, axis])
-    return state, ok, value
-
-  def done(value):
-    return abs(value - pressure) <= pressure_tol * pressure
-
-  states = {}  # log(scale) -> (state, ok, pressure)
-
-  def record(u):
-    states.pop(u, None)  # the last recorded last
-    states[u] = relax(u)
-    reason = stop() if stop is not None else None
+      self.body.reference = last  # the next relaxation starts from the last good state
+    value = state.pressure if self.axis is None else float(state.stress[self.axis, self.axis])
+    self.records.pop(u, None)  # the last recorded last
+    self.records[u] = state, ok, value
+    reason = self.stop() if self.stop is not None else None
     if reason is not None:
       raise Stopped(reason)
-    return states[u]
+    return self.records[u]
 
-  def best():
-    return min((k for k in states if states[k][1]), default=list(states)[-1],
-               key=lambda k: abs(states[k][2] - pressure))
+  def best(self) -> float:
+    """The ``u`` of the valid record nearest the target (else the last)."""
+    r = self.records
+    return min((k for k in r if r[k][1]), default=list(r)[-1],
+               key=lambda k: abs(r[k][2] - self.target))
 
-  def outcome(u, reason=None):
-    state, ok, value = states[u]
+  def outcome(self, u: float, reason: Optional[str] = None) -> PressureState:
+    state, ok, value = self.records[u]
     if not ok:
       reason = state.analysis.validity_reason or state.result.stop_reason
-    converged = reason is None and state.result.converged and done(value)
-    return PressureState(state, pressure, value, axis, float(np.exp(u)), bool(converged),
-                         reason is None, reason, count[0])
+    converged = reason is None and state.result.converged and self.done(value)
+    return PressureState(state, self.target, value, self.axis, float(np.exp(u)),
+                         bool(converged), reason is None, reason, self.relaxations)
 
-  def search():  # noqa: C901 (three phases in order; see relax_at_pressure)
+  def run(self) -> PressureState:
+    u, step, value = self.enter_range()
+    if self.done(value):
+      return self.outcome(u)
+    ends = self.bracket(u, step, value)
+    if isinstance(ends, PressureState):
+      return ends
+    lo, hi = ends
+    if self.done(self.records[lo][2]):
+      return self.outcome(lo)
+    return self.refine(lo, hi)
+
+  def enter_range(self):
+    """``(u, step, value)`` of the first valid state: a start outside the
+    model's range grows the box until it is inside."""
     u, step = 0., FIRST_STEP
-    _, ok, value = record(u)
-    # a start outside the model's range: grow the box until it is inside
+    _, ok, value = self.record(u)
     while not ok:
       u += step
       step *= 2
-      _, ok, value = record(u)
-    if done(value):
-      return outcome(u)
-    # a bracket: pressure above the target at lo (the smaller box), below at hi
-    if value > pressure:
+      _, ok, value = self.record(u)
+    return u, step, value
+
+  def bracket(self, u: float, step: float, value: float):
+    """``(lo, hi)``, the pressure above the target at ``lo`` (the smaller
+    box) and below it at ``hi``, by doubling steps in ``u``; or the outcome
+    where the model's range ends before the target."""
+    if value > self.target:  # grow the box
       lo = u
-      while value > pressure:
+      while value > self.target:
         u += step
         step *= 2
-        _, ok, value = record(u)
+        _, ok, value = self.record(u)
         if not ok:
-          return outcome(u)
-        if value > pressure:
+          return self.outcome(u)
+        if value > self.target:
           lo = u
-      hi = u
-    else:
-      hi, bad = u, None
-      while True:
-        if bad is None:
-          u = hi - step
-          step *= 2
-        else:  # bisect towards where the model's range ends
-          u = 0.5 * (hi + bad)
-        state, ok, value = record(u)
-        if not ok:
-          bad = u
-          if hi - bad < RANGE_RESOLUTION:
-            return outcome(hi, f"the target pressure {pressure:.6g} is beyond the model's range: "
-                               f'the highest pressure of a valid state is {states[hi][2]:.6g} '
-                               f'(more compressed: {state.analysis.validity_reason or state.result.stop_reason})')
-        elif value >= pressure:
-          lo = u
-          break
-        else:
-          hi = u
-    if done(states[lo][2]):
-      return outcome(lo)
+      return lo, u
+    hi, bad = u, None  # shrink it, bisecting towards where the model's range ends
+    while True:
+      if bad is None:
+        u = hi - step
+        step *= 2
+      else:
+        u = 0.5 * (hi + bad)
+      state, ok, value = self.record(u)
+      if not ok:
+        bad = u
+        if hi - bad < RANGE_RESOLUTION:
+          return self.outcome(hi, f"the target pressure {self.target:.6g} is beyond the model's "
+                                  f'range: the highest pressure of a valid state is '
+                                  f'{self.records[hi][2]:.6g} (more compressed: '
+                                  f'{state.analysis.validity_reason or state.result.stop_reason})')
+      elif value >= self.target:
+        return u, hi
+      else:
+        hi = u
 
-    class Stop(Exception):
-      """Ends the root search at a state within tolerance, or outside the range."""
+  def refine(self, lo: float, hi: float) -> PressureState:
+    """Brent's method (SciPy's ``brentq``) in the bracket, each evaluation a
+    relaxation, until a state is within tolerance or outside the range."""
 
     def residual(u):
       # the bracket's ends are taken as recorded: relaxed again (from another
       # start) a foam may land in another metastable state, of the other sign
-      _, ok, value = states[u] if u in (lo, hi) else record(u)
-      if not ok or done(value):
-        raise Stop
-      return value - pressure
+      _, ok, value = self.records[u] if u in (lo, hi) else self.record(u)
+      if not ok or self.done(value):
+        raise _Found
+      return value - self.target
     try:
-      brentq(residual, lo, hi, xtol=1e-15, rtol=4 * np.finfo(float).eps, maxiter=max_relaxations)
-    except Stop:
+      brentq(residual, lo, hi, xtol=1e-15, rtol=4 * np.finfo(float).eps,
+             maxiter=self.max_relaxations)
+    except _Found:
       pass
-    last = list(states)[-1]
-    return outcome(last if not states[last][1] else best())
-
-  try:
-    return search()
-  except Stopped as stopped:
-    return dataclasses.replace(outcome(best()), converged=False, stop_reason=str(stopped))
+    last = list(self.records)[-1]
+    return self.outcome(last if not self.records[last][1] else self.best())
 
 
-class Stopped(Exception):
-  """A stop requested between two relaxations (its reason)."""
+class _Found(Exception):
+  """Ends the root search at a state within tolerance, or outside the range."""

@@ -285,9 +285,9 @@ def test_trajectory_frames_are_written_whole(tmp_path):
   # as when the run is gone) leaves only whole frames in the file
   import struct
   from foam_md import structures
-  from foam_md.io import outputs
+  from foam_md.io import trajectory as trajectories
   atoms = structures.fcc_cluster(0.2)
-  writer = outputs.TrajectoryWriter(tmp_path / 't.extxyz', atoms)
+  writer = trajectories.TrajectoryWriter(tmp_path / 't.extxyz', atoms)
   for step in range(3):
     writer.write(step, atoms.positions + step, np.zeros((13, 3)), -step)
   whole = (tmp_path / 't.extxyz').read_bytes()
@@ -298,7 +298,7 @@ def test_trajectory_frames_are_written_whole(tmp_path):
   assert (tmp_path / 't.extxyz').read_bytes() == whole
   assert [f.info['step'] for f in ase.io.read(tmp_path / 't.extxyz', index=':')] == [0, 1, 2]
   # a second writer on the same path starts the file again
-  outputs.TrajectoryWriter(tmp_path / 't.extxyz', atoms).write(7, atoms.positions,
+  trajectories.TrajectoryWriter(tmp_path / 't.extxyz', atoms).write(7, atoms.positions,
                                                                 np.zeros((13, 3)), 0.)
   assert [f.info['step'] for f in ase.io.read(tmp_path / 't.extxyz', index=':')] == [7]
 

@@ -8,7 +8,7 @@ import ase.io
 
 from foam_md import bubbles, structures
 
-from foam_md.io import outputs
+from foam_md.io import trajectory as trajectories
 from foam_md.equilibrate import Equilibrator
 from foam_md.observers import Observer
 from foam_md.external import HarmonicCage
@@ -115,7 +115,7 @@ def _write_frames(writer):
 
 def test_interrupted_run_keeps_written_frames(tmp_path, fcc_cell):
   scene = Scene(fcc_cell, 1.0, model=Durian(), fixed='outer')
-  writer = outputs.TrajectoryWriter(tmp_path / 'trajectory.extxyz', scene.to_atoms())
+  writer = trajectories.TrajectoryWriter(tmp_path / 'trajectory.extxyz', scene.to_atoms())
   write = _write_frames(writer)
 
   def write_then_stop(report):

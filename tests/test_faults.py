@@ -24,7 +24,7 @@ import gsd.hoomd
 import numpy as np
 import pytest
 
-from foam_md.io.outputs import read_trajectory
+from foam_md.io.trajectory import read_trajectory
 
 N_BUBBLES = 300
 SCENE = f"""

@@ -1,4 +1,4 @@
-"""GSD trajectories (foam_md.io.outputs): HOOMD's schema, read back by gsd.hoomd
+"""GSD trajectories (foam_md.io.trajectory, foam_md.io.gsd): HOOMD's schema, read back by gsd.hoomd
 and by foam_md's reader, chosen by the extension of ``[output] trajectory``;
 render and plot read them like extended XYZ."""
 import json
@@ -12,7 +12,7 @@ from foam_md.cell import Cell, hoomd_box, hoomd_lattice
 
 from foam_md.app import cli, config
 
-from foam_md.io import outputs
+from foam_md.io import trajectory as trajectories
 
 from foam_md.viz import plots, render
 from foam_md.errors import FoamInputError
@@ -41,7 +41,7 @@ def frames_of(cell, count=3):
 
 
 def write(path, template, frames):
-  writer = outputs.TrajectoryWriter(path, template)
+  writer = trajectories.TrajectoryWriter(path, template)
   for frame in frames:
     writer.write(*frame)
   writer.close()
@@ -54,7 +54,7 @@ def test_round_trip_through_foam_md_and_gsd(tmp_path, kind):
   path = tmp_path / 'trajectory.gsd'
   write(path, template, frames)
 
-  read = outputs.read_trajectory(path)
+  read = trajectories.read_trajectory(path)
   assert len(read) == len(frames)
   for atoms, (step, positions, forces, energy) in zip(read, frames):
     # float64 chunks: exact up to the rounding of the rotation and the wrap
@@ -70,8 +70,8 @@ def test_round_trip_through_foam_md_and_gsd(tmp_path, kind):
     else:
       assert atoms.pbc.all()
       np.testing.assert_array_equal(atoms.cell.array, cell)
-  assert outputs.read_trajectory(path, -1).info['step'] == frames[-1][0]
-  assert [a.info['step'] for a in outputs.read_trajectory(path, slice(1, None))] == [7, 14]
+  assert trajectories.read_trajectory(path, -1).info['step'] == frames[-1][0]
+  assert [a.info['step'] for a in trajectories.read_trajectory(path, slice(1, None))] == [7, 14]
 
   # the same file as HOOMD-based programs read it (gsd.hoomd alone)
   with gsd.hoomd.open(path) as trajectory:
@@ -131,7 +131,7 @@ def test_a_gsd_file_of_another_program_reads_in_hoomds_frame(tmp_path):
   frame.particles.diameter = [1.0, 3.0]
   with gsd.hoomd.open(tmp_path / 'hoomd.gsd', 'w') as trajectory:
     trajectory.append(frame)
-  atoms = outputs.read_trajectory(tmp_path / 'hoomd.gsd', 0)
+  atoms = trajectories.read_trajectory(tmp_path / 'hoomd.gsd', 0)
   lattice = np.array([[4.0, 0, 0], [2.5, 5.0, 0], [0, 0, 6.0]])
   np.testing.assert_array_equal(atoms.cell.array, lattice)
   # the box's corner, not its centre, at the origin
@@ -152,14 +152,14 @@ def test_bad_trajectory_names_and_files(tmp_path):
       config.Output(trajectory=value)
   (tmp_path / 'broken.gsd').write_bytes(b'not a gsd file' * 20)
   with pytest.raises(FoamInputError, match='not a readable GSD trajectory'):
-    outputs.read_trajectory(tmp_path / 'broken.gsd')
+    trajectories.read_trajectory(tmp_path / 'broken.gsd')
   template, frames = frames_of(None, 1)
   write(tmp_path / 'one.gsd', template, frames)
   with pytest.raises(FoamInputError, match='no frame 3 '):
-    outputs.read_trajectory(tmp_path / 'one.gsd', 3)
+    trajectories.read_trajectory(tmp_path / 'one.gsd', 3)
   (tmp_path / 'frames.dcd').write_bytes(b'')
   with pytest.raises(FoamInputError, match='not a trajectory'):
-    outputs.read_trajectory(tmp_path / 'frames.dcd')
+    trajectories.read_trajectory(tmp_path / 'frames.dcd')
 
 
 SCENE = """
@@ -187,7 +187,7 @@ def test_runs_write_gsd_render_and_plot_read_it_and_reruns_refuse(tmp_path, caps
   out = tmp_path / 'run'
   assert cli.main(['run', str(tmp_path / 'scene.toml'), '--out', str(out), '--quiet']) in (0, 1)
   results = json.loads((out / 'results.json').read_text())
-  frames = outputs.read_trajectory(out / 'frames.gsd')
+  frames = trajectories.read_trajectory(out / 'frames.gsd')
   steps = [a.info['step'] for a in frames]
   assert steps[0] == 0 and steps[-1] == results['steps'] and set(range(0, 61, 10)) <= set(steps)
   np.testing.assert_allclose(frames[-1].positions, results['positions'], rtol=0, atol=1e-12)
@@ -214,7 +214,7 @@ def test_runs_write_gsd_render_and_plot_read_it_and_reruns_refuse(tmp_path, caps
   assert cli.main(['run', str(tmp_path / 'scene.toml'), '--out', str(out), '--force',
                    '--quiet']) in (0, 1)
   # --force replaced the trajectory: one run's frames, not two
-  assert len(outputs.read_trajectory(out / 'frames.gsd')) == len(frames)
+  assert len(trajectories.read_trajectory(out / 'frames.gsd')) == len(frames)
 
 
 def test_a_sweep_writes_one_gsd_frame_per_point_and_structure_order_opts_out(tmp_path):
@@ -225,7 +225,7 @@ def test_a_sweep_writes_one_gsd_frame_per_point_and_structure_order_opts_out(tmp
   cfg = config.load(tmp_path / 'scene.toml')
   from foam_md.app.runner import run_config
   results = run_config(cfg, tmp_path / 'run', log=lambda line: None)
-  frames = outputs.read_trajectory(tmp_path / 'run' / 'trajectory.gsd')
+  frames = trajectories.read_trajectory(tmp_path / 'run' / 'trajectory.gsd')
   assert len(frames) == 2
   for atoms, point in zip(frames, results['sweep']):
     np.testing.assert_allclose(atoms.positions, point['positions'], rtol=0, atol=1e-12)

@@ -96,5 +96,5 @@ def test_the_layers_are_read():
   # the reader sees the imports it checks: the driver's, a lazy one, a package's
   assert {'foam_md.app.jobs', 'foam_md.app.tasks'} <= GRAPH['foam_md.app.runner']
   assert 'foam_md.viz.render' in GRAPH['foam_md.app.cli']  # imported inside a function
-  assert layer('foam_md.scene') == 0 < layer('foam_md.io.outputs') < layer('foam_md.viz.render') \
+  assert layer('foam_md.scene') == 0 < layer('foam_md.io.trajectory') < layer('foam_md.viz.render') \
       < layer('foam_md.app.cli')

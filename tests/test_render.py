@@ -12,7 +12,7 @@ import trimesh
 from matplotlib.colors import rgb_to_hsv, to_rgb
 from matplotlib.image import imread
 
-from foam_md.io import outputs
+from foam_md.io import tables
 from foam_md.viz import plots, render, shapes
 from foam_md.physics import single_contact_displacement
 from foam_md.errors import FoamInputError
@@ -242,7 +242,7 @@ def test_plot_run_writes_the_three_plots(run_dir, tmp_path):
 def test_plot_run_with_history_only_and_bad_runs(run_dir, tmp_path):
   (run_dir / 'trajectory.extxyz').unlink()
   assert [p.name for p in plots.plot_run(run_dir)] == ['convergence.png']
-  history = outputs.read_history(run_dir / 'history.csv')
+  history = tables.read_history(run_dir / 'history.csv')
   assert np.isnan(history['energy'][1]) and history['energy'][0] == 0.01
   with pytest.raises(FoamInputError, match='run directory missing'):
     plots.plot_run(tmp_path / 'nowhere')

@@ -33,7 +33,7 @@ from foam_md import barostat, bubbles, deform, scene, structures
 from foam_md.app import limits
 from foam_md.cell import Cell
 
-from foam_md.io import outputs
+from foam_md.io import trajectory as trajectories
 from foam_md.errors import FoamInputError
 from foam_md.external import Gravity, HarmonicCage
 from foam_md.models import Durian, MorseWitten
@@ -349,7 +349,7 @@ class Output(Params, kw_only=True):
   """``trajectory``: ``true`` writes ``trajectory.extxyz``, ``false`` no
   trajectory, a file name ending in ``.extxyz`` or ``.gsd`` that file in the
   run directory, in the format its extension names
-  (:func:`foam_md.io.outputs.trajectory_file`); ``frame_every``: steps
+  (:func:`foam_md.io.trajectory.trajectory_file`); ``frame_every``: steps
   between its frames (default: one per chunk; it does not change the chunk);
   ``structure_order``: add each state's ``structure_order``
   (:mod:`foam_md.order`) to ``results.json`` (about 9 s for 10^5 bubbles)."""
@@ -360,12 +360,12 @@ class Output(Params, kw_only=True):
 
   def __post_init__(self):
     super().__post_init__()
-    outputs.trajectory_file(self.trajectory)
+    trajectories.trajectory_file(self.trajectory)
 
   @property
   def trajectory_file(self) -> Optional[str]:
     """The trajectory's file name in the run directory (None: none)."""
-    return outputs.trajectory_file(self.trajectory)
+    return trajectories.trajectory_file(self.trajectory)
 
 
 class Deform(Params, kw_only=True):

@@ -44,7 +44,7 @@ struct) would read::
           yield Point(self.scene, record.result, {'time': record.time})
 
       def finish(self, run, points, rows):
-        outputs.write_flow(run.out / 'flow.csv', self.records)
+        tables.write_flow(run.out / 'flow.csv', self.records)
         results, history = super().finish(run, points, rows)
         results['flow'] = flow.summary(self.records)
         return results, history
@@ -65,7 +65,7 @@ from foam_md.app.limits import check_size
 from foam_md.cell import Cell
 from foam_md.equilibrate import History, Result
 from foam_md.errors import FoamInputError
-from foam_md.io import outputs
+from foam_md.io import tables
 from foam_md.models import Durian
 from foam_md.observers import Observer
 from foam_md.scene import Scene
@@ -308,7 +308,7 @@ class _Points(Job):
     return results, history
 
   def _table(self, path, rows):
-    outputs.write_sweep(path, self.label, rows)
+    tables.write_sweep(path, self.label, rows)
 
 
 class SerialSweep(_Points):
@@ -433,5 +433,5 @@ class StrainPath(_Points):
         return
 
   def _table(self, path, rows):
-    outputs.write_path(path, rows)
+    tables.write_path(path, rows)
 

@@ -31,7 +31,8 @@ from foam_md.app import tasks
 from foam_md.app.config import Config
 from foam_md.app.jobs import Batch, Point, Pressure, Run, SerialSweep, Single, StrainPath
 from foam_md.errors import FoamInputError
-from foam_md.io import outputs
+from foam_md.io import trajectory as trajectories
+from foam_md.io import tables
 from foam_md.observers import Observer
 
 # the modes, the first that wants a config runs it (a [flow] job goes first)
@@ -172,10 +173,10 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
   timings = {'structure': time.perf_counter() - t}
   with connect() if connect is not None else contextlib.nullcontext(client) as client:
     job.client = client
-    out = outputs.prepare_run_dir(out_dir, overwrite, files=[cfg.output.trajectory_file])
+    out = tables.prepare_run_dir(out_dir, overwrite, files=[cfg.output.trajectory_file])
     # the handlers stay until results.json is written: a signal never cuts an output
     with Interrupt() as interrupt:
-      with outputs.trajectory(out, cfg.output.trajectory_file) as writer:
+      with trajectories.writer(out, cfg.output.trajectory_file) as writer:
         run = Run(out, writer, [interrupt.observer()], lambda: interrupt.reason, log,
                   cfg.output.frame_every)
         results, history = _drive(job, run, computes(cfg, interrupt, timings, log), timings)
@@ -212,12 +213,12 @@ def _finish(cfg: Config, out: Path, results: dict, history, interrupt: Interrupt
   if interrupt.signal is not None:
     results['stop_reason'] = interrupt.reason
   t_out = time.perf_counter()
-  outputs.write_history(out / 'history.csv', history)
+  tables.write_history(out / 'history.csv', history)
   results.update(method=cfg.equilibrate.method, config=cfg.to_dict(),
                  config_path=None if config_path is None else str(config_path))
   timings.update(total_in_run=time.perf_counter() - t, output=time.perf_counter() - t_out)
   results['timings'] = timings
-  outputs.write_json(out / 'results.json', results)
+  tables.write_json(out / 'results.json', results)
 
 
 def summary_line(results: dict, parameter: Optional[str] = None, evaluated: bool = False) -> str:

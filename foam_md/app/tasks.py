@@ -49,7 +49,8 @@ from foam_md.app import jobs, process
 from foam_md.app.config import Config
 from foam_md.equilibrate import History
 from foam_md.errors import FoamInputError
-from foam_md.io import outputs
+from foam_md.io import trajectory as trajectories
+from foam_md.io import tables
 
 POINTS = 'points'
 # a local cluster's scheduler settings (see the module docstring)
@@ -116,7 +117,7 @@ def run_point(cfg: Config, index: int, out: Path, config_path=None,
   except Exception as error:  # a point's failure is its own: reported, the sweep goes on
     line = f'{type(error).__name__}: {error}'
     point_dir(out, index).mkdir(parents=True, exist_ok=True)
-    outputs.write_json(point_dir(out, index) / 'results.json',
+    tables.write_json(point_dir(out, index) / 'results.json',
                        {'error': line, 'traceback': traceback.format_exc(),
                         'config': point.to_dict()})
     return line
@@ -152,7 +153,7 @@ class Finished(jobs.Point):
 
   @property
   def history(self) -> History:
-    h = outputs.read_history(point_dir(self.out, self.index) / 'history.csv')
+    h = tables.read_history(point_dir(self.out, self.index) / 'history.csv')
     return History(h['step'].astype(int), h['max_force'], h['mean_force'], h['energy'])
 
   def write_frame(self, writer) -> None:
@@ -161,7 +162,7 @@ class Finished(jobs.Point):
       # the point's own bytes: the text of a frame read back has lost digits
       writer.write_encoded(path.read_bytes())
       return
-    atoms = outputs.read_trajectory(path, -1)
+    atoms = trajectories.read_trajectory(path, -1)
     positions, radii, box = bubbles.to_arrays(atoms)
     writer.write(atoms.info['step'], positions, atoms.get_forces(), atoms.info['energy'],
                  bubbles.from_arrays(positions, radii, box, fixed=atoms.arrays['fixed']))
@@ -246,7 +247,7 @@ class DaskSweep(jobs.Job):
                    skipped_points=sorted(i for i, s in self.status.items() if s == 'skipped'))
     rows = [{**p, 'energy': p['energy'] or dict.fromkeys(('total', 'contacts', 'external'))}
             for p in sweep]
-    outputs.write_sweep(run.out / 'sweep.csv', parameter, rows)
+    tables.write_sweep(run.out / 'sweep.csv', parameter, rows)
     if run.writer is not None:
       for index in complete:  # in the sweep's order, not as they finished
         done[index][0].write_frame(run.writer)

@@ -15,7 +15,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Patch
 
 from foam_md.errors import FoamInputError
-from foam_md.io.outputs import find_trajectory, read_history
+from foam_md.io.trajectory import find_trajectory
+from foam_md.io.tables import read_history
 from foam_md.viz.render import FIXED_COLOUR, FREE_COLOUR, read_frame
 
 _HISTORY = 'history.csv'
@@ -27,7 +28,7 @@ def plot_run(run_dir, out_dir=None, overwrite=False):
   order.png for a run directory.
 
   convergence.png needs history.csv, structure.png the run's trajectory
-  (:func:`foam_md.io.outputs.find_trajectory`: .extxyz or .gsd; first and last
+  (:func:`foam_md.io.trajectory.find_trajectory`: .extxyz or .gsd; first and last
   frame, bubbles to scale in the x-y projection), summary.png both,
   stress_strain.png the sweep.csv of a strain path (``[deform] mode``),
   order.png the ``structure_order`` of results.json (q6 against q4 of each

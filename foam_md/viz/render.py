@@ -40,7 +40,7 @@ from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
 from foam_md.cell import Cell
 from foam_md.errors import FoamInputError
-from foam_md.io.outputs import READ_FORMATS, read_trajectory
+from foam_md.io.trajectory import READ_FORMATS, read_trajectory
 from foam_md.viz.shapes import scene_meshes, tube_meshes
 
 FREE_COLOUR = '#6fa8dc'
@@ -178,7 +178,7 @@ def load_scene(source):
 
 
 def read_frame(path, index):
-  """One frame of a trajectory (.extxyz or .gsd, :func:`foam_md.io.outputs.read_trajectory`)
+  """One frame of a trajectory (.extxyz or .gsd, :func:`foam_md.io.trajectory.read_trajectory`)
   as a dictionary.
 
   Returns {'positions' [n, 3], 'radii' [n], 'fixed' [n] bool, 'box' (3x3

@@ -1,49 +1,24 @@
-"""Run outputs: the trajectory (extended XYZ or GSD), history CSV, results JSON.
+"""Trajectories: extended XYZ or GSD, appended frame by frame, read back.
 
-A run directory holds its trajectory (``[output] trajectory``: the start, a
-frame every ``[output] frame_every`` steps and at each chunk's end, or one per
-sweep point), ``history.csv`` (``step,max_force,mean_force,energy`` per step,
-energy only where logged) and ``results.json``. The trajectory's extension
-picks its format (:func:`trajectory_file`):
+A run's trajectory (``[output] trajectory``) holds the start, a frame every
+``[output] frame_every`` steps and at each chunk's end, or one per sweep
+point; its extension picks its format (:func:`trajectory_file`):
 
 ``.extxyz``
   positions, per-atom ``radius``, ``forces`` and ``fixed``; frame info
   ``step``, ``energy`` (as calculator result), ``max_force``; readable by
   ``ase.io.read(path, index=':')`` and by OVITO.
 ``.gsd``
-  HOOMD's schema (``gsd.hoomd``; HOOMD-blue, OVITO and freud read it), all
-  floats float64 (``precision='double'``): ``particles/diameter`` = 2 R,
-  ``particles/types`` ``['free', 'fixed']`` with ``particles/typeid`` 1 for
-  a fixed bubble, ``configuration/step``, and per frame the logs
-  ``log/foam_md/energy`` [1] (gamma R0^2), ``log/foam_md/max_force`` [1]
-  (gamma R0), ``log/particles/foam_md/force`` [n, 3], ``log/foam_md/cell``
-  [3, 3] (the ASE cell, rows the lattice vectors; zeros in free space) and
-  ``log/foam_md/origin`` [3]. HOOMD's box is a parallelepiped centred on
-  the origin with lattice vectors (Lx, 0, 0), (xy Ly, Ly, 0), (xz Lz, yz
-  Lz, Lz): the file's positions are ``(r - origin) @ Q``, with ``Q`` the
-  rotation (a reflection too, for a left-handed cell) that brings the cell
-  into that form and ``origin`` the cell's centre, wrapped into the box with
-  ``particles/image`` counting the lattice vectors taken off. A free-space
-  scene gets the box that just encloses the bubbles' spheres, centred on
-  them (``origin``; ``Q`` = 1, images 0); HOOMD-based readers see it as
-  periodic. ``configuration/box`` is float32 in gsd whatever the precision,
-  so :func:`read_trajectory` takes the cell from ``log/foam_md/cell``: the
-  round trip of positions, radii, cell, step, energy and forces is exact to
-  float64 rounding (~1e-16 relative).
+  HOOMD's schema (:mod:`foam_md.io.gsd`).
 
 Each frame is formatted in memory and appended whole as the run goes, so a
 run killed at any moment (even by SIGKILL) leaves a file of whole frames,
 every prefix of it readable (see :class:`TrajectoryWriter` for how).
 :func:`read_trajectory` reads both formats as ASE ``Atoms``.
-``results.json`` is written atomically. Existing outputs are never replaced
-unless ``overwrite`` is set.
 """
 import contextlib
-import csv
 import io
 import json
-import math
-import os
 import pickle
 import struct
 import subprocess
@@ -57,21 +32,13 @@ import ase.io
 from ase import Atoms
 from ase.calculators.singlepoint import SinglePointCalculator
 
-from foam_md import deform
-from foam_md.cell import Cell, hoomd_lattice
 from foam_md.errors import FoamInputError
+from foam_md.io import gsd
 
-# what a run writes, and the plots `foam-md plot` adds (a rerun replaces them all)
-RUN_FILES = ('results.json', 'history.csv', 'trajectory.extxyz', 'trajectory.gsd', 'sweep.csv',
-             'convergence.png', 'structure.png', 'summary.png', 'order.png',
-             'stress_strain.png')
 # the trajectory formats a run writes, by file extension; read, also .xyz
 TRAJECTORY_FORMATS = {'.extxyz': 'extxyz', '.gsd': 'gsd'}
 READ_FORMATS = {**TRAJECTORY_FORMATS, '.xyz': 'extxyz'}
 DEFAULT_TRAJECTORY = 'trajectory.extxyz'
-# particles/types of a GSD trajectory: typeid 1 marks a fixed bubble
-GSD_TYPES = ('free', 'fixed')
-
 
 def trajectory_file(value) -> Optional[str]:
   """The trajectory's file name for ``[output] trajectory``: ``True`` is
@@ -97,24 +64,6 @@ def trajectory_format(path) -> str:
   if suffix not in READ_FORMATS:
     raise FoamInputError(f'{path}: not a trajectory (.extxyz or .gsd)')
   return READ_FORMATS[suffix]
-
-
-def prepare_run_dir(path, overwrite=False, files=()) -> Path:
-  """Create the run directory; refuse if it holds outputs (``RUN_FILES``
-  and the further names in ``files``, e.g. the run's trajectory) and not
-  ``overwrite``."""
-  path = Path(path)
-  if path.exists() and not path.is_dir():
-    raise FoamInputError(f'{path}: exists and is not a directory')
-  names = dict.fromkeys([*RUN_FILES, *(f for f in files if f)])
-  existing = [f for f in names if (path / f).exists()]
-  if existing and not overwrite:
-    raise FoamInputError(f'{path}: already holds {", ".join(existing)}; '
-                         'use --force to overwrite or choose another --out')
-  path.mkdir(parents=True, exist_ok=True)
-  for f in existing:
-    (path / f).unlink()
-  return path
 
 
 # The process that appends the frames (see TrajectoryWriter): it reads
@@ -201,7 +150,7 @@ def _extxyz_frame(atoms) -> bytes:
 
 
 def _gsd_frame(atoms) -> bytes:
-  return pickle.dumps(gsd_chunks(atoms), protocol=pickle.HIGHEST_PROTOCOL)
+  return pickle.dumps(gsd.gsd_chunks(atoms), protocol=pickle.HIGHEST_PROTOCOL)
 
 
 _ENCODERS = {'extxyz': _extxyz_frame, 'gsd': _gsd_frame}
@@ -287,42 +236,6 @@ class TrajectoryWriter:
       self.write(frame.step, frame.position, frame.force, frame.energy)
 
 
-# -- GSD: HOOMD's box and frame ------------------------------------------------
-
-def gsd_chunks(atoms) -> dict:
-  """The GSD chunks (``'particles/position'``: array, ...) of one frame of
-  bubbles: ``Atoms`` with ``radius`` (and ``fixed``) arrays, ``info['step']``
-  and a calculator holding energy and forces (see the module docstring)."""
-  positions = np.asarray(atoms.positions, dtype=np.float64)
-  radii = np.asarray(atoms.arrays['radius'], dtype=np.float64)
-  fixed = np.asarray(atoms.arrays.get('fixed', np.zeros(len(atoms), bool)), bool)
-  if atoms.pbc.any():
-    cell = np.asarray(atoms.cell.array, dtype=np.float64)
-    box, inside, image, q, origin = Cell(cell).in_hoomd_box(positions)
-  else:
-    # the box that just encloses the spheres, centred on them
-    cell, q = np.zeros((3, 3)), np.eye(3)
-    lo, hi = (positions - radii[:, None]).min(axis=0), (positions + radii[:, None]).max(axis=0)
-    origin, box = 0.5 * (lo + hi), np.concatenate([hi - lo, np.zeros(3)])
-    inside, image = positions - origin, np.zeros_like(positions)
-  energy, forces = atoms.calc.results['energy'], atoms.calc.results['forces']
-  return {
-      'configuration/step': int(atoms.info['step']),
-      'configuration/box': box,
-      'particles/N': len(atoms),
-      'particles/types': list(GSD_TYPES),
-      'particles/typeid': fixed.astype(np.uint32),
-      'particles/position': inside,
-      'particles/image': image.astype(np.int32),
-      'particles/diameter': 2. * radii,
-      'log/foam_md/energy': np.array([energy], dtype=np.float64),
-      'log/foam_md/max_force': np.array([atoms.info['max_force']], dtype=np.float64),
-      'log/particles/foam_md/force': np.asarray(forces, dtype=np.float64) @ q,
-      'log/foam_md/cell': cell,
-      'log/foam_md/origin': origin,
-  }
-
-
 # -- reading trajectories ------------------------------------------------------
 
 def read_trajectory(path, index=slice(None)):
@@ -342,7 +255,7 @@ def read_trajectory(path, index=slice(None)):
   if not path.is_file():
     raise FoamInputError(f'{path}: file missing')
   if trajectory_format(path) == 'gsd':
-    return _read_gsd(path, index)
+    return gsd.read_gsd(path, index)
   try:
     frames = ase.io.read(path, index=index, format='extxyz')
   except IndexError:
@@ -357,51 +270,6 @@ def read_trajectory(path, index=slice(None)):
     if atoms.calc is not None and 'energy' in atoms.calc.results:
       atoms.info['energy'] = float(atoms.calc.results['energy'])
   return frames
-
-
-def _read_gsd(path, index):
-  import gsd.hoomd  # only where a GSD file is read
-  try:
-    trajectory = gsd.hoomd.open(str(path), 'r')
-  except Exception as error:  # gsd raises RuntimeError, OSError, ... on a bad file
-    raise FoamInputError(f'{path}: not a readable GSD trajectory ({error})') from None
-  with trajectory:
-    n = len(trajectory)
-    if isinstance(index, slice):
-      return [_gsd_atoms(trajectory, k, path) for k in range(n)[index]]
-    if not -n <= index < n:
-      raise FoamInputError(f'{path}: no frame {index} ({n} frames)')
-    return _gsd_atoms(trajectory, index % n, path)
-
-
-def _gsd_atoms(trajectory, k, path):
-  frame = trajectory[k]
-  p = frame.particles
-  types = list(p.types)
-  fixed = (np.asarray(p.typeid) == types.index('fixed')) if 'fixed' in types else \
-      np.zeros(p.N, bool)
-  log = frame.log
-  if 'foam_md/cell' in log:
-    cell, origin = np.asarray(log['foam_md/cell']), np.asarray(log['foam_md/origin'])
-    periodic = bool(np.any(cell))
-    q, lattice = Cell(cell).hoomd_basis() if periodic else (np.eye(3), None)
-  else:  # another program's file: HOOMD's frame, the box's corner at the origin
-    lattice = hoomd_lattice(frame.configuration.box)
-    cell, q, origin, periodic = lattice, np.eye(3), 0.5 * lattice.sum(axis=0), True
-  positions = np.asarray(p.position, dtype=np.float64)
-  if periodic:
-    positions = positions + np.asarray(p.image, dtype=np.float64) @ lattice
-  positions = positions @ q.T + origin
-  atoms = Atoms('X' * p.N, positions=positions, cell=cell if periodic else None, pbc=periodic)
-  atoms.new_array('radius', 0.5 * np.asarray(p.diameter, dtype=np.float64))
-  atoms.new_array('fixed', fixed)
-  atoms.info['step'] = int(frame.configuration.step)
-  if 'foam_md/energy' in log:
-    energy = float(log['foam_md/energy'][0])
-    forces = np.asarray(log['particles/foam_md/force'], dtype=np.float64) @ q.T
-    atoms.info.update(energy=energy, max_force=float(log['foam_md/max_force'][0]))
-    atoms.calc = SinglePointCalculator(atoms, energy=energy, forces=forces)
-  return atoms
 
 
 def find_trajectory(run_dir) -> Optional[Path]:
@@ -422,97 +290,9 @@ def find_trajectory(run_dir) -> Optional[Path]:
   return found[0] if found else None
 
 
-def trajectory(run_dir, name: Optional[str]):
+def writer(run_dir, name: Optional[str]):
   """The trajectory writer of a run into ``run_dir / name`` (a context
   manager that closes it however the run ends), or None for no ``name``."""
   return contextlib.nullcontext() if name is None else TrajectoryWriter(Path(run_dir) / name)
 
 
-HISTORY_COLUMNS = ('step', 'max_force', 'mean_force', 'energy')
-
-
-def write_history(path, history) -> None:
-  """``step,max_force,mean_force,energy`` rows of a :class:`History`."""
-  with open(path, 'w', newline='') as handle:
-    out = csv.writer(handle)
-    out.writerow(HISTORY_COLUMNS)
-    for s, a, b, e in zip(history.step, history.max_force, history.mean_force, history.energy):
-      out.writerow([int(s), repr(float(a)), repr(float(b)), '' if math.isnan(e) else repr(float(e))])
-
-
-def read_history(path) -> dict:
-  """Columns of a ``history.csv`` (:func:`write_history`) as float arrays
-  ``[rows]``: ``{'step', 'max_force', 'mean_force', 'energy'}``, energy NaN
-  on the rows where it was not logged."""
-  path = Path(path)
-  with open(path, newline='') as stream:
-    reader = csv.DictReader(stream)
-    missing = set(HISTORY_COLUMNS[:3]) - set(reader.fieldnames or ())
-    if missing:
-      raise FoamInputError(f'{path}: not a history.csv (missing column {", ".join(sorted(missing))})')
-    rows = []
-    for line, row in enumerate(reader, start=2):
-      try:
-        rows.append([float(row[k]) for k in HISTORY_COLUMNS[:3]]
-                    + [float(row.get('energy') or 'nan')])
-      except (TypeError, ValueError):
-        raise FoamInputError(f'{path}, line {line}: not a number') from None
-  if not rows:
-    raise FoamInputError(f'{path}: no rows')
-  return dict(zip(HISTORY_COLUMNS, np.array(rows).T))
-
-
-def _plain(value):
-  if isinstance(value, dict):
-    return {k: _plain(v) for k, v in value.items()}
-  if isinstance(value, (list, tuple)):
-    return [_plain(v) for v in value]
-  if isinstance(value, np.ndarray):
-    return _plain(value.tolist())
-  if isinstance(value, (np.bool_,)):
-    return bool(value)
-  if isinstance(value, (np.integer,)):
-    return int(value)
-  if isinstance(value, (float, np.floating)):
-    value = float(value)
-    return value if math.isfinite(value) else None
-  return value
-
-
-def write_json(path, data) -> None:
-  """Write ``data`` as JSON atomically (temporary file, then rename)."""
-  path = Path(path)
-  tmp = path.with_suffix(path.suffix + '.tmp')
-  tmp.write_text(json.dumps(_plain(data), indent=1))
-  os.replace(tmp, path)
-
-
-def write_sweep(path, parameter, rows) -> None:
-  """One CSV row per sweep point: the parameter, convergence and energies."""
-  with open(path, 'w', newline='') as handle:
-    out = csv.writer(handle)
-    out.writerow([parameter, 'converged', 'valid', 'steps', 'max_force', 'energy_total',
-                  'energy_contacts', 'energy_external', 'pressure'])
-    for r in rows:
-      e = r['energy']
-      out.writerow([r[parameter], r['converged'], r['valid'], r['steps'], r['max_force'],
-                    e['total'], e['contacts'], e['external'], r.get('pressure')])
-
-
-def write_path(path, points) -> None:
-  """``sweep.csv`` of a strain path: one row per step (``strain``, convergence,
-  energies, pressure, liquid fraction, :func:`foam_md.deform.path_stress`, the
-  rearrangement since the last step (:func:`foam_md.deform.contact_changes`; empty on the
-  first) and the 9 stress components ``stress_xx, stress_xy, ...`` row by
-  row; a step without a finite stress has them empty)."""
-  with open(path, 'w', newline='') as handle:
-    out = csv.writer(handle)
-    out.writerow(['strain', 'converged', 'valid', 'steps', 'max_force', 'energy_total',
-                  'energy_contacts', 'energy_external', 'pressure', 'liquid_fraction',
-                  'path_stress', *deform.REARRANGEMENT_KEYS, *deform.STRESS_COLUMNS])
-    for p in points:
-      e, stress = p['energy'], p['stress']
-      out.writerow([p['strain'], p['converged'], p['valid'], p['steps'], p['max_force'],
-                    e['total'], e['contacts'], e['external'], p['pressure'], p['liquid_fraction'],
-                    p['path_stress'], *('' if p[k] is None else p[k] for k in deform.REARRANGEMENT_KEYS),
-                    *(np.ravel(stress) if stress is not None else [''] * 9)])
