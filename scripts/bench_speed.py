@@ -282,7 +282,7 @@ def startup(quick):
                      ('warm cache', {'FOAM_MD_CACHE': str(cache)}),
                      ('cache off', {'FOAM_MD_CACHE': 'off'})):
     out_dir = cache.parent / 'foam_md_bench_run'
-    code = (f"import sys; from foam_md import cli; sys.exit(cli.main(['run', 'configs/mw_fcc_fixed_cage.toml', "
+    code = (f"import sys; from foam_md.app import cli; sys.exit(cli.main(['run', 'configs/mw_fcc_fixed_cage.toml', "
             f"'--out', {str(out_dir)!r}, '--force', '--quiet']))")
     wall, _ = _python(code, env)
     res = json.loads((out_dir / 'results.json').read_text())
