@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from foam_md import mechanics
+from foam_md import bubbles, mechanics
 from foam_md.app import config, jobs, runner
 from foam_md.errors import FoamInputError
+from foam_md.io import trajectory as trajectories
 
 # the planar zigzag of configs/column_zigzag_durian.toml: 8 Durian bubbles in
 # a cylinder, periodic along its axis
@@ -152,3 +153,13 @@ def test_a_pressure_run_that_only_evaluates_says_so(tmp_path):
   (line,) = lines
   assert 'evaluated' in line and 'converged' not in line, line
   assert results['steps'] == 0 and 'pressure_reached' in results
+
+
+def test_the_runs_trajectory_writer_is_closed_when_the_run_raises(tmp_path):
+  atoms = bubbles.from_arrays(np.zeros((1, 3)), [1.0])
+  with pytest.raises(RuntimeError):
+    with trajectories.writer(tmp_path, 't.extxyz') as writer:
+      writer.write(0, atoms.positions, np.zeros((1, 3)), 0.0, atoms)
+      raise RuntimeError('a run fails')
+  assert writer._appender.poll() == 0  # the appender finished, not left to a finalizer
+  assert len(trajectories.read_trajectory(tmp_path / 't.extxyz')) == 1
