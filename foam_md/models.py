@@ -31,6 +31,7 @@ from foam_md import contacts as contacts_lib
 from foam_md import durian as durian_lib
 from foam_md import morse_witten as mw_lib
 from foam_md.morse_witten import hessian as mw_hessian
+from foam_md.morse_witten import pair as mw_pair
 from foam_md import physics, precision
 from foam_md.errors import FoamInputError
 from foam_md.interaction import Interaction, Unbounded, stateless
@@ -155,6 +156,62 @@ class Durian(Params, tag='durian', tag_field='name', kw_only=True):
     def apply(R, state, neighbor=None, **kwargs):
       return moving_fn(R, neighbor, **kwargs) + state.energy, state
     return ModelParts(neighbor_fn, energy, evaluate, Interaction(init, apply), moving_neighbor_fn)
+
+
+class MorseWittenPairs(Params, tag='morse_witten_pairs', tag_field='name', kw_only=True):
+  """Pairwise contacts with Morse-Witten's single-contact stiffness
+  (:mod:`foam_md.morse_witten.pair`): as cheap a step as Durian's, and a
+  state relaxed with it lies near the Morse-Witten minimum; the
+  pre-relaxation of Morse-Witten runs (:meth:`MorseWitten.pre_relaxation`).
+
+  Attributes:
+    coupling: the mean-field share of the Green's coupling on each facet,
+      ``sum_{c' != c} G`` at equal forces (<= 0; the fcc crystal's is
+      ``analytic.FCC_COUPLING`` = -0.157; 0: every contact as if alone).
+    force_threshold: contacts above this force are reported as outside the
+      accurate range.
+  """
+  coupling: Annotated[float, Meta(le=0, ge=-0.5)] = 0.
+  force_threshold: Annotated[float, Meta(gt=0)] = physics.ACCURATE_FORCE
+  # the contacts are as stiff as Morse-Witten's (see MorseWitten.default_dt)
+  default_dt = 0.05
+  bytes_per_bubble = Durian.bytes_per_bubble
+
+  def interaction_range(self, radii) -> float:
+    return 2. * float(np.max(radii))
+
+  def default_force_tol(self, dtype) -> float:
+    return precision.force_tol(dtype)
+
+  def check_force_tol(self, force_tol: float, dtype) -> None:
+    """Forces are resolved to round-off: every tolerance > 0 is reachable."""
+
+  def build(self, space, radii, walls, neighbors: Optional[NeighborPolicy], free) -> ModelParts:
+    radii = jnp.asarray(radii, dtype=float)
+    if neighbors is None:
+      all_pairs_fn = mw_pair.mw_pair(space.displacement, radii, self.coupling, walls)
+      neighbor_fn, ij = None, contacts_lib.all_pairs(radii.shape[0])
+
+      def energy_fn(R, neighbor=None, **kwargs):
+        return all_pairs_fn(R, **kwargs)
+    else:
+      neighbor_fn, energy_fn = mw_pair.mw_pair_neighbor_list(
+          space.displacement, neighbors.box, radii, self.coupling, walls, **neighbors.kwargs)
+
+    def report(R, neighbor=None, **kwargs):
+      i, j = contacts_lib.neighbor_pairs(neighbor) if neighbor is not None else ij
+      con = contacts_lib.all_contacts(space.displacement, R, radii, i, j, walls, **kwargs)
+      R_i = radii[con.i]
+      force = jnp.where(con.is_wall, mw_pair.facet_force(con.overlap, R_i, self.coupling),
+                        mw_pair.pair_force(con.overlap, R_i,
+                                           radii[jnp.where(con.is_wall, con.i, con.j)],
+                                           self.coupling))
+      return durian_lib.ContactForces(con, jnp.where(con.mask, force, 0.))
+    # the pairs of two fixed bubbles stay in (a constant energy): this model
+    # only pre-relaxes
+    energy = stateless(energy_fn, uses_neighbor=True)
+    return ModelParts(neighbor_fn, energy, value_and_grad_report(energy_fn, report), energy,
+                      neighbor_fn)
 
 
 class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):

@@ -38,6 +38,8 @@ import time
 from pathlib import Path
 
 LIQUID_FRACTION, POLYDISPERSITY, FORCE_TOL = 0.3, 0.1, 1e-10
+# a phase also reports the steps until its largest force first drops below this
+MARK = 1e-5
 
 
 def _relax(scene, positions, force_tol, max_steps, dt=None):
@@ -51,10 +53,12 @@ def _relax(scene, positions, force_tol, max_steps, dt=None):
   result = scene.equilibrate(positions, force_tol=force_tol, max_steps=max_steps, dt=dt,
                              progress=False)
   run_s, cpu_s = time.perf_counter() - t, time.process_time() - cpu
+  below = result.history.max_force[1:] < MARK
   return np.asarray(result.position), dict(
       steps=result.steps, rebuilds=result.rebuilds, reallocations=result.reallocations,
       compile_s=compile_s, run_s=run_s, run_cpu_s=cpu_s, max_force=result.max_force,
-      converged=result.converged, energy=result.energy, stop_reason=result.stop_reason)
+      converged=result.converged, energy=result.energy, stop_reason=result.stop_reason,
+      steps_to_mark=int(np.argmax(below)) + 1 if below.any() else None)
 
 
 def foam_config(model, n: int, seed: int = 0, **equilibrate):
@@ -109,29 +113,57 @@ def _rebuild_cost(scene, R, repeat=3):
           (None, None) if host is None else _best(lambda: host.rebuild(nbr, moved).idx, repeat))
 
 
-def _phases(scene, positions, cfg, spec, dtype, host_rebuild=True) -> tuple:
+def start_model(start: str):
+  """``(model, force_tol or None)`` of a pre-relaxation named ``start``:
+  ``durian`` (harmonic springs, today's), ``pairs`` or ``pairs:COUPLING``
+  (:class:`foam_md.models.MorseWittenPairs`, ``fcc`` for the crystal's
+  coupling), each optionally ``@FORCE_TOL`` (default the runner's)."""
+  from foam_md import analytic
+  from foam_md.models import Durian, MorseWittenPairs
+  name, _, tol = start.partition('@')
+  name, _, coupling = name.partition(':')
+  if name == 'durian':
+    model = Durian()
+  elif name == 'pairs':
+    model = MorseWittenPairs(coupling=analytic.FCC_COUPLING if coupling == 'fcc'
+                             else float(coupling or 0.))
+  else:
+    raise SystemExit(f'unknown start {start!r}')
+  return model, float(tol) if tol else None
+
+
+def _phases(scene, positions, cfg, spec, dtype, host_rebuild=True, start='durian') -> tuple:
   """``(end positions, {phase: measures})``: the row's phases (a Morse-Witten
-  pre-relaxation, then the main run) from ``positions``;
-  ``host_rebuild=False``: with jax-md's rebuild in the chunks."""
+  pre-relaxation named ``start``, :func:`start_model`, then the main run)
+  from ``positions``; ``host_rebuild=False``: with jax-md's rebuild in the
+  chunks."""
   import numpy as np
   from foam_md import runner
-  from foam_md.models import Durian
   from foam_md.scene import Scene
   if not host_rebuild:
     scene._neighbor_rebuild = None  # before its first equilibrator: a private switch
   phases = {}
   if scene.parts.range_limited:
     # the pre-relaxation of runner.start_positions, phase by phase
-    durian = Scene(scene.positions, scene.radii, scene.space.box, Durian(), scene.externals,
-                   ~scene.free, scene.uses_neighbor_list, scene.skin)
+    model, tol = start_model(start)
+    pre = Scene(scene.positions, scene.radii, scene.space.box, model, scene.externals,
+                ~scene.free, scene.uses_neighbor_list, scene.skin)
     if not host_rebuild:
-      durian._neighbor_rebuild = None
+      pre._neighbor_rebuild = None
     positions, phases['prerelax'] = _relax(
-        durian, positions, runner.PRERELAX_FORCE_TOL[np.dtype(dtype)],
+        pre, positions, tol or runner.PRERELAX_FORCE_TOL[np.dtype(dtype)],
         min(cfg.equilibrate.max_steps, runner.PRERELAX_MAX_STEPS))
   positions, phases['main'] = _relax(scene, positions, spec['force_tol'],
                                      cfg.equilibrate.max_steps, spec.get('dt'))
   return positions, phases
+
+
+def _largest_shift(scene, a, b) -> float:
+  """The largest distance (minimum image) between the bubbles of two states."""
+  import jax
+  import numpy as np
+  d = jax.vmap(scene.space.displacement)(jax.numpy.asarray(a), jax.numpy.asarray(b))
+  return float(np.linalg.norm(np.asarray(d), axis=1).max())
 
 
 def one(spec: dict) -> dict:
@@ -157,8 +189,18 @@ def one(spec: dict) -> dict:
              neighbor_list=scene.uses_neighbor_list, force_tol=force_tol,
              host_rebuild=scene._neighbor_rebuild is not None)
   spec = dict(spec, force_tol=force_tol)
-  positions, phases = _phases(scene, scene.positions, cfg, spec, dtype)
+  starts = spec.get('starts') or ['durian']
+  positions, phases = _phases(scene, scene.positions, cfg, spec, dtype, start=starts[0])
   row.update(phases)
+  if scene.parts.range_limited and len(starts) > 1:
+    # the other starts from the same packing in this process, each end state
+    # compared with the first's
+    row['starts'] = {starts[0]: dict(phases, energy_difference=0., largest_shift=0.)}
+    for start in starts[1:]:
+      end, other = _phases(scene, scene.positions, cfg, spec, dtype, start=start)
+      row['starts'][start] = dict(other, energy_difference=other['main']['energy']
+                                  - phases['main']['energy'],
+                                  largest_shift=_largest_shift(scene, end, positions))
   if spec.get('compare_rebuild'):
     # both variants alternated on the same packing: the host's (above, first)
     # and jax-md's rebuild inside the chunks, each on a scene of its own
@@ -264,6 +306,26 @@ def compare_table(rows) -> str:
   return '\n'.join(lines)
 
 
+def starts_table(rows) -> str:
+  """The Morse-Witten rows' pre-relaxations side by side (``--starts``): per
+  phase its steps and CPU seconds (compiles left out), the Morse-Witten steps
+  until the largest force first drops below :data:`MARK`, and the end
+  state against the first start's (energy difference, largest shift)."""
+  lines = ['| N | start | prerelax steps | prerelax CPU (s) | Morse-Witten steps | '
+           f'of which to {MARK:g} | Morse-Witten CPU (s) | CPU per step (ms) | total CPU (s) | '
+           'energy | energy - first | largest shift |', '|' + '---|' * 12]
+  for r in rows:
+    for start, run in r.get('starts', {}).items():
+      pre, main = run['prerelax'], run['main']
+      lines.append(
+          f'| {r["n"]} | {start} | {pre["steps"]} | {pre["run_cpu_s"]:.1f} | {main["steps"]} | '
+          f'{main["steps_to_mark"]} | {main["run_cpu_s"]:.1f} | '
+          f'{1e3 * main["run_cpu_s"] / max(main["steps"], 1):.1f} | '
+          f'{pre["run_cpu_s"] + main["run_cpu_s"]:.1f} | {main["energy"]:.10g} | '
+          f'{run["energy_difference"]:.2e} | {run["largest_shift"]:.2e} |')
+  return '\n'.join(lines)
+
+
 def _child(flag, spec, env, timeout) -> dict:
   """What this script prints with ``flag`` and ``spec`` in a process of its own."""
   try:
@@ -292,6 +354,9 @@ def main(argv=None):
   p.add_argument('--compare-rebuild', type=int, metavar='REPEATS',
                  help="also run with jax-md's neighbour-list rebuild inside the chunks, the "
                       'two variants alternated REPEATS times in one process')
+  p.add_argument('--starts', nargs='+', default=['durian'],
+                 help='Morse-Witten pre-relaxations to compare in each row (bench_equilibrium.'
+                      'start_model: durian, pairs, pairs:fcc, pairs:-0.08, each optionally @TOL)')
   p.add_argument('--timeout', type=float, default=3600, help='seconds per row')
   p.add_argument('--json', help='also write the rows here')
   p.add_argument('--one', help=argparse.SUPPRESS)  # a row's spec, in its own process
@@ -313,7 +378,7 @@ def main(argv=None):
       for float32 in (False, True) if args.float32 else (False,):
         spec = dict(n=n, model=model, float32=float32, skin=args.skin, max_steps=args.max_steps,
                     dt=args.dt, capacity_multiplier=args.capacity_multiplier,
-                    compare_rebuild=args.compare_rebuild,
+                    compare_rebuild=args.compare_rebuild, starts=args.starts,
                     save=str(Path(tempfile.gettempdir()) / f'bench_eq_{os.getpid()}.npy')
                     if float32 else None)
         row = _child('--one', spec, env, args.timeout)
@@ -331,6 +396,9 @@ def main(argv=None):
   if args.compare_rebuild:
     print()
     print(compare_table(rows))
+  if any('starts' in r for r in rows):
+    print()
+    print(starts_table(rows))
   if args.json:
     with open(args.json, 'w') as handle:
       json.dump(rows, handle, indent=1)
