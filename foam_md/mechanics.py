@@ -277,7 +277,11 @@ def _sparse_moduli(scene, R, report, members, kwargs):
   K = rows[:, z] + sparse.diags(np.r_[np.zeros(active.size), np.full(positions.size, TETHER)])
   B = rows[:, strain].toarray()
   try:
-    lu = sparse_linalg.splu(K.tocsc())
+    # K is symmetric: a minimum-degree ordering of K + K^T with diagonal
+    # pivots preferred fills 0.65x of COLAMD's and factorises 2.3x faster at
+    # N = 1000 (docs/benchmarks.md, issue 20)
+    lu = sparse_linalg.splu(K.tocsc(), permc_spec='MMD_AT_PLUS_A', diag_pivot_thresh=0.1,
+                            options=dict(SymmetricMode=True))
   except RuntimeError:  # exactly singular
     return np.full((3, 3, 3, 3), np.nan), False
   X = lu.solve(B)

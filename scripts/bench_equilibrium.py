@@ -117,7 +117,9 @@ def start_model(start: str):
   """``(model, force_tol or None)`` of a pre-relaxation named ``start``:
   ``durian`` (harmonic springs, today's), ``pairs`` or ``pairs:COUPLING``
   (:class:`foam_md.models.MorseWittenPairs`, ``fcc`` for the crystal's
-  coupling), each optionally ``@FORCE_TOL`` (default the runner's)."""
+  coupling), each optionally ``@FORCE_TOL`` (default the runner's). A
+  suffix ``+tail=DT`` (taken off before this) runs the Morse-Witten phase
+  to :data:`MARK` with the model's time step and the rest with ``DT``."""
   from foam_md import analytic
   from foam_md.models import Durian, MorseWittenPairs
   name, _, tol = start.partition('@')
@@ -145,7 +147,7 @@ def _phases(scene, positions, cfg, spec, dtype, host_rebuild=True, start='durian
   phases = {}
   if scene.parts.range_limited:
     # the pre-relaxation of runner.start_positions, phase by phase
-    model, tol = start_model(start)
+    model, tol = start_model(start.partition('+')[0])
     pre = Scene(scene.positions, scene.radii, scene.space.box, model, scene.externals,
                 ~scene.free, scene.uses_neighbor_list, scene.skin)
     if not host_rebuild:
@@ -153,6 +155,21 @@ def _phases(scene, positions, cfg, spec, dtype, host_rebuild=True, start='durian
     positions, phases['prerelax'] = _relax(
         pre, positions, tol or runner.PRERELAX_FORCE_TOL[np.dtype(dtype)],
         min(cfg.equilibrate.max_steps, runner.PRERELAX_MAX_STEPS))
+  tail = start.partition('+tail=')[2]
+  if tail:
+    positions, phases['head'] = _relax(scene, positions, MARK, cfg.equilibrate.max_steps,
+                                       spec.get('dt'))
+    positions, phases['tail'] = _relax(scene, positions, spec['force_tol'],
+                                       cfg.equilibrate.max_steps, float(tail))
+    # the two as one phase for the tables
+    head, rest = phases['head'], phases['tail']
+    phases['main'] = dict(rest, steps=head['steps'] + rest['steps'],
+                          rebuilds=head['rebuilds'] + rest['rebuilds'],
+                          run_s=head['run_s'] + rest['run_s'],
+                          run_cpu_s=head['run_cpu_s'] + rest['run_cpu_s'],
+                          compile_s=head['compile_s'] + rest['compile_s'],
+                          steps_to_mark=head['steps'])
+    return positions, phases
   positions, phases['main'] = _relax(scene, positions, spec['force_tol'],
                                      cfg.equilibrate.max_steps, spec.get('dt'))
   return positions, phases
@@ -192,12 +209,17 @@ def one(spec: dict) -> dict:
   starts = spec.get('starts') or ['durian']
   positions, phases = _phases(scene, scene.positions, cfg, spec, dtype, start=starts[0])
   row.update(phases)
+  save_dir = spec.get('save_dir')
+  if save_dir and scene.parts.range_limited:
+    np.save(Path(save_dir) / f'{spec["n"]}_{starts[0]}.npy', positions)
   if scene.parts.range_limited and len(starts) > 1:
     # the other starts from the same packing in this process, each end state
     # compared with the first's
     row['starts'] = {starts[0]: dict(phases, energy_difference=0., largest_shift=0.)}
     for start in starts[1:]:
       end, other = _phases(scene, scene.positions, cfg, spec, dtype, start=start)
+      if save_dir:
+        np.save(Path(save_dir) / f'{spec["n"]}_{start}.npy', end)
       row['starts'][start] = dict(other, energy_difference=other['main']['energy']
                                   - phases['main']['energy'],
                                   largest_shift=_largest_shift(scene, end, positions))
@@ -292,7 +314,7 @@ def compare_table(rows) -> str:
   for r in rows:
     for variant, runs in r.get('compare_rebuild_runs', {}).items():
       cpu = [_run_cpu(run) for run in runs]
-      wall = [sum(run[p]['run_s'] for p in run) for run in runs]
+      wall = [sum(run[p]['run_s'] for p in ('prerelax', 'main') if p in run) for run in runs]
       pre = {f'{run["prerelax"]["steps"]} / {run["prerelax"]["rebuilds"]}'
              for run in runs if 'prerelax' in run}
       main = {f'{run["main"]["steps"]} / {run["main"]["rebuilds"]}' for run in runs}
@@ -357,6 +379,7 @@ def main(argv=None):
   p.add_argument('--starts', nargs='+', default=['durian'],
                  help='Morse-Witten pre-relaxations to compare in each row (bench_equilibrium.'
                       'start_model: durian, pairs, pairs:fcc, pairs:-0.08, each optionally @TOL)')
+  p.add_argument('--save-dir', help='write the Morse-Witten end state of each start here (N_START.npy)')
   p.add_argument('--timeout', type=float, default=3600, help='seconds per row')
   p.add_argument('--json', help='also write the rows here')
   p.add_argument('--one', help=argparse.SUPPRESS)  # a row's spec, in its own process
@@ -379,6 +402,7 @@ def main(argv=None):
         spec = dict(n=n, model=model, float32=float32, skin=args.skin, max_steps=args.max_steps,
                     dt=args.dt, capacity_multiplier=args.capacity_multiplier,
                     compare_rebuild=args.compare_rebuild, starts=args.starts,
+                    save_dir=args.save_dir,
                     save=str(Path(tempfile.gettempdir()) / f'bench_eq_{os.getpid()}.npy')
                     if float32 else None)
         row = _child('--one', spec, env, args.timeout)

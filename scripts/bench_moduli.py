@@ -11,10 +11,20 @@ compiled program (the best is listed). Prints a table with the ratio
 moduli / relaxation.
 
     python scripts/bench_moduli.py [--n 1000] [--liquid-fraction 0.2] [--models durian,morse_witten]
+    python scripts/bench_moduli.py --n 4000 --state end.npy    # a relaxed state, no relaxation
+
+Morse-Witten rows also give the moduli with SuperLU's default column
+ordering (COLAMD, before issue 20) beside the symmetric minimum-degree
+ordering ``mechanics.moduli`` uses now, in the same process, with the
+largest relative difference of the moduli. ``--state``: the Morse-Witten
+end state of ``scripts/bench_equilibrium.py`` at this ``--n`` (its foam:
+liquid fraction 0.3, ``--save-dir``), whose moduli are timed without
+relaxing (the relaxation's time is that script's).
 """
 import argparse
 import functools
 import time
+import types
 
 import numpy as np
 import jax
@@ -43,7 +53,10 @@ def main():
   parser.add_argument('--seed', type=int, default=0)
   parser.add_argument('--models', default='durian,morse_witten')
   parser.add_argument('--repeat', type=int, default=2)
+  parser.add_argument('--state', help="a relaxed Morse-Witten state of bench_equilibrium's foam")
   args = parser.parse_args()
+  if args.state:
+    return from_state(args)
 
   atoms = structures.random_packing(args.n, args.liquid_fraction, args.polydispersity,
                                     seed=args.seed)
@@ -74,6 +87,10 @@ def main():
     for _ in range(args.repeat):
       m, t = timed(functools.partial(mechanics.moduli, scene, result.position, result.neighbor))
       mod.append(t)
+    if name == 'morse_witten':
+      _, _, t_colamd, diff = compare_lu(scene, result.position, result.neighbor, args.repeat)
+      print(f'morse_witten moduli with COLAMD (before issue 20): {t_colamd:.1f} s CPU (best), '
+            f'largest relative difference {diff:.1e}', flush=True)
     analysis = scene.analyse(result.position, result.neighbor)
     # a Morse-Witten run's relaxation includes its Durian pre-relaxation
     whole = min(relax) + (0. if name == 'durian' else t_pre)
@@ -93,6 +110,53 @@ def main():
   print(f'(1st: with compilation; best: compiled; ratio = moduli / relaxation; the Morse-Witten '
         f'relaxation starts from the Durian pre-relaxation, {t_pre:.1f} s more (best), which the '
         f'last column adds)')
+
+
+def with_colamd(fn):
+  """``fn()`` with ``mechanics``' sparse LU on SuperLU's default ordering
+  (COLAMD, non-symmetric mode): the factorisation before issue 20."""
+  real = mechanics.sparse_linalg
+  mechanics.sparse_linalg = types.SimpleNamespace(splu=lambda A, **unused: real.splu(A))
+  try:
+    return fn()
+  finally:
+    mechanics.sparse_linalg = real
+
+
+def compare_lu(scene, R, neighbor, repeat):
+  """``(moduli, best CPU s now, best CPU s with COLAMD, largest relative
+  difference)``: the two factorisations alternated ``repeat`` times."""
+  now, before = [], []
+  for _ in range(repeat):
+    c = time.process_time()
+    m = mechanics.moduli(scene, R, neighbor)
+    now.append(time.process_time() - c)
+    c = time.process_time()
+    m0 = with_colamd(lambda: mechanics.moduli(scene, R, neighbor))
+    before.append(time.process_time() - c)
+  diff = float(np.abs(m.voigt - m0.voigt).max() / np.abs(m0.voigt).max())
+  return m, min(now), min(before), diff
+
+
+def from_state(args):
+  """The moduli of a saved relaxed state, both factorisations."""
+  import resource
+  import sys
+  from pathlib import Path
+  sys.path.insert(0, str(Path(__file__).resolve().parent))
+  from bench_equilibrium import foam_config
+  from foam_md import runner
+  scene = runner.build_scene(foam_config(MorseWitten(), args.n))
+  R = jax.numpy.asarray(np.load(args.state))
+  neighbor = scene.allocate(R)
+  m, now, before, diff = compare_lu(scene, R, neighbor, args.repeat)
+  print('| N | moduli CPU, symmetric ordering (s) | moduli CPU, COLAMD (s) | ratio | '
+        'largest relative difference | converged | B | G | peak RSS (MB) |')
+  print('|---|---|---|---|---|---|---|---|---|')
+  print(f'| {args.n} | {now:.1f} | {before:.1f} | {before / now:.2f} | {diff:.1e} | '
+        f'{m.converged} | {m.bulk:.5g} | {m.shear:.5g} | '
+        f'{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} |')
+  return 0
 
 
 if __name__ == '__main__':
