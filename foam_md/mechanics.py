@@ -13,8 +13,9 @@
   Morse-Witten: the same definition from the exact sparse Hessian of its
   energy (:mod:`foam_md.morse_witten.hessian`: the forces' response to the
   geometry included) over the active forces, the positions and the six
-  strains, factorised once by SciPy's sparse LU for the six strain
-  directions. jax-md's route (CG over Hessian-vector products, each of which
+  strains, solved for the six strain directions by SciPy's sparse LU or,
+  for large foams (:data:`ITERATIVE_ABOVE`), by MINRES with a block
+  preconditioner (PyAMG on the positions' block). jax-md's route (CG over Hessian-vector products, each of which
   solves the forces' response again) gives the same numbers about 60 times
   slower at 1000 bubbles.
 
@@ -50,11 +51,21 @@ MIN_CONTACTS = 4
 RELAXED = 1e-5
 # residual (2-norm, relative) of jax-md's CG solve of the non-affine response
 CG_TOL = 1e-10
-# the sparse LU solve of the non-affine response counts as converged when one
-# step of iterative refinement changes the moduli by less than this relative
-# to their largest entry (a nearly singular Hessian fails it; the LU's
-# backward error is small even then)
+# the sparse solve of the non-affine response (LU or MINRES) counts as
+# converged when one step of iterative refinement changes the moduli by less
+# than this relative to their largest entry (a nearly singular Hessian fails
+# it; the LU's backward error is small even then)
 LU_TOL = 1e-8
+# the non-affine solve of a Morse-Witten foam: SciPy's sparse LU up to this
+# many unknowns (active forces and positions), above it MINRES with a block
+# preconditioner (the LU's fill grows about as the square of the unknowns:
+# docs/benchmarks.md, issue 20)
+ITERATIVE_ABOVE = 40_000
+# MINRES's relative residual for the response, and for the refinement step
+# that judges it (the correction needs only its size)
+MINRES_TOL = 1e-12
+REFINEMENT_TOL = 1e-6
+MINRES_ITERATIONS = 20_000
 # jax-md's tether of the non-affine solve (athermal_moduli's default): keeps
 # the rigid translations of a periodic foam from making the Hessian singular
 TETHER = 1e-10
@@ -276,18 +287,55 @@ def _sparse_moduli(scene, R, report, members, kwargs):
   rows = H[z]
   K = rows[:, z] + sparse.diags(np.r_[np.zeros(active.size), np.full(positions.size, TETHER)])
   B = rows[:, strain].toarray()
+  solve = (_factorised(K) if z.size <= ITERATIVE_ABOVE else _minres(K.tocsr(), active.size))
+  if solve is None:  # exactly singular
+    return np.full((3, 3, 3, 3), np.nan), False
+  X, solved = solve(B, MINRES_TOL)
+  M = H[strain][:, strain].toarray() - B.T @ X
+  # judged on the moduli, not on X: the translations (tethered) make X
+  # uncertain along directions that add nothing to them
+  correction, refined = solve(B - K @ X, REFINEMENT_TOL)
+  change = np.abs(B.T @ correction).max()
+  C = tensor(M / (np.outer(STRAIN_WEIGHT, STRAIN_WEIGHT) * scene.space.volume))
+  return C, bool(solved and refined and change <= LU_TOL * np.abs(M).max())
+
+
+def _factorised(K):
+  """``solve(B, tol) -> (X, True)`` by SciPy's sparse LU of ``K``, or None
+  where ``K`` is exactly singular."""
   try:
     # K is symmetric: a minimum-degree ordering of K + K^T with diagonal
     # pivots preferred fills 0.65x of COLAMD's and factorises 2.3x faster at
     # N = 1000 (docs/benchmarks.md, issue 20)
     lu = sparse_linalg.splu(K.tocsc(), permc_spec='MMD_AT_PLUS_A', diag_pivot_thresh=0.1,
                             options=dict(SymmetricMode=True))
-  except RuntimeError:  # exactly singular
-    return np.full((3, 3, 3, 3), np.nan), False
-  X = lu.solve(B)
-  M = H[strain][:, strain].toarray() - B.T @ X
-  # judged on the moduli, not on X: the translations (tethered) make X
-  # uncertain along directions that add nothing to them
-  change = np.abs(B.T @ lu.solve(B - K @ X)).max()
-  C = tensor(M / (np.outer(STRAIN_WEIGHT, STRAIN_WEIGHT) * scene.space.volume))
-  return C, bool(change <= LU_TOL * np.abs(M).max())
+  except RuntimeError:
+    return None
+  return lambda B, tol: (lu.solve(B), True)
+
+
+def _minres(K, n_forces: int):
+  """``solve(B, tol) -> (X, converged)``: SciPy's MINRES on the saddle
+  system ``K = [[A, C], [C^T, D]]`` (``A``: the ``n_forces`` active forces,
+  negative definite; ``D``: the positions) column by column, to the relative
+  residual ``tol``, preconditioned by the positive definite block diagonal
+  ``[-diag(A), S0]``, with ``S0 = D - C^T diag(A)^-1 C`` the energy Hessian
+  of the diagonal force response, applied by one V-cycle of PyAMG's
+  smoothed aggregation (the rigid translations as its near-null space)."""
+  import pyamg
+  A_diag = K.diagonal()[:n_forces]
+  C, D = K[:n_forces, n_forces:], K[n_forces:, n_forces:]
+  S0 = (D - C.T @ sparse.diags(1. / A_diag) @ C).tocsr()
+  translations = np.kron(np.ones((S0.shape[0] // 3, 1)), np.eye(3))
+  cycle = pyamg.smoothed_aggregation_solver(S0, B=translations,
+                                            symmetry='symmetric').aspreconditioner()
+
+  def precondition(v):
+    return np.concatenate([v[:n_forces] / -A_diag, cycle @ v[n_forces:]])
+  M = sparse_linalg.LinearOperator(K.shape, matvec=precondition, dtype=K.dtype)
+
+  def solve(B, tol):
+    columns, infos = zip(*(sparse_linalg.minres(K, b, M=M, rtol=tol, maxiter=MINRES_ITERATIONS)
+                           for b in B.T))
+    return np.stack(columns, axis=1), not any(infos)
+  return solve

@@ -368,3 +368,23 @@ def test_morse_witten_moduli_are_jax_mds_on_the_exact_energy():
   reference = mechanics.voigt(C)
   np.testing.assert_allclose(m.voigt, reference, atol=1e-8 * np.abs(reference).max())
   assert m.shear > 0 and m.bulk > 0
+
+
+def test_morse_witten_moduli_by_minres_are_the_lu_ones(monkeypatch):
+  """The iterative route of ``mechanics.moduli`` (MINRES on the joint
+  system, block preconditioner with PyAMG), forced at this small size,
+  against the sparse LU on the same state; its refinement check passes."""
+  scene, R = _random_morse_witten_foam()
+  lu = mechanics.moduli(scene, R)
+  monkeypatch.setattr(mechanics, 'ITERATIVE_ABOVE', 0)
+  iterative = mechanics.moduli(scene, R)
+  assert lu.converged and iterative.converged and iterative.rattlers == lu.rattlers
+  np.testing.assert_allclose(iterative.voigt, lu.voigt, rtol=0,
+                             atol=1e-9 * np.abs(lu.voigt).max())
+
+
+def test_minres_that_cannot_converge_is_not_reported_converged(monkeypatch):
+  scene, R = _random_morse_witten_foam()
+  monkeypatch.setattr(mechanics, 'ITERATIVE_ABOVE', 0)
+  monkeypatch.setattr(mechanics, 'MINRES_ITERATIONS', 3)
+  assert not mechanics.moduli(scene, R).converged
