@@ -58,9 +58,11 @@ CG_TOL = 1e-10
 LU_TOL = 1e-8
 # the non-affine solve of a Morse-Witten foam: SciPy's sparse LU up to this
 # many unknowns (active forces and positions), above it MINRES with a block
-# preconditioner (the LU's fill grows about as the square of the unknowns:
-# docs/benchmarks.md, issue 20)
-ITERATIVE_ABOVE = 40_000
+# preconditioner. Measured (docs/benchmarks.md, issue 20): the LU is 5.6x
+# faster at 7145 unknowns (N = 1000) and 2.4x at 28623 (N = 4000, 101 s),
+# but its fill grows as unknowns^1.7 (157 million entries, 4.6 GB, at 4000):
+# at N = 10^4 it would need ~9 GB, MINRES's memory stays that of K
+ITERATIVE_ABOVE = 60_000
 # MINRES's relative residual for the response, and for the refinement step
 # that judges it (the correction needs only its size)
 MINRES_TOL = 1e-12
