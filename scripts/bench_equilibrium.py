@@ -119,7 +119,8 @@ def start_model(start: str):
   (:class:`foam_md.models.MorseWittenPairs`, ``fcc`` for the crystal's
   coupling), each optionally ``@FORCE_TOL`` (default the runner's). A
   suffix ``+tail=DT`` (taken off before this) runs the Morse-Witten phase
-  to :data:`MARK` with the model's time step and the rest with ``DT``."""
+  to :data:`MARK` with the model's time step and the rest with ``DT``;
+  ``+step_tol=TOL`` runs it with that ``MorseWitten.step_tol``."""
   from foam_md import analytic
   from foam_md.models import Durian, MorseWittenPairs
   name, _, tol = start.partition('@')
@@ -139,6 +140,7 @@ def _phases(scene, positions, cfg, spec, dtype, host_rebuild=True, start='durian
   pre-relaxation named ``start``, :func:`start_model`, then the main run)
   from ``positions``; ``host_rebuild=False``: with jax-md's rebuild in the
   chunks."""
+  import msgspec
   import numpy as np
   from foam_md import runner
   from foam_md.scene import Scene
@@ -155,7 +157,13 @@ def _phases(scene, positions, cfg, spec, dtype, host_rebuild=True, start='durian
     positions, phases['prerelax'] = _relax(
         pre, positions, tol or runner.PRERELAX_FORCE_TOL[np.dtype(dtype)],
         min(cfg.equilibrate.max_steps, runner.PRERELAX_MAX_STEPS))
-  tail = start.partition('+tail=')[2]
+  options = dict(option.split('=') for option in start.split('+')[1:])
+  tail = options.get('tail')
+  if 'step_tol' in options:
+    # the model with another step_tol, on a scene of its own
+    scene = Scene(scene.positions, scene.radii, scene.space.box,
+                  msgspec.structs.replace(scene.model, step_tol=float(options['step_tol'])),
+                  scene.externals, ~scene.free, scene.uses_neighbor_list, scene.skin)
   if tail:
     positions, phases['head'] = _relax(scene, positions, MARK, cfg.equilibrate.max_steps,
                                        spec.get('dt'))
