@@ -125,7 +125,9 @@ def with_colamd(fn):
 
 def compare_lu(scene, R, neighbor, repeat):
   """``(moduli, best CPU s now, best CPU s with COLAMD, largest relative
-  difference)``: the two factorisations alternated ``repeat`` times."""
+  difference)``: the two factorisations alternated ``repeat`` times, after
+  a first call that compiles the local Hessians."""
+  mechanics.moduli(scene, R, neighbor)
   now, before = [], []
   for _ in range(repeat):
     c = time.process_time()
