@@ -160,9 +160,9 @@ class Durian(Params, tag='durian', tag_field='name', kw_only=True):
 
 class MorseWittenPairs(Params, tag='morse_witten_pairs', tag_field='name', kw_only=True):
   """Pairwise contacts with Morse-Witten's single-contact stiffness
-  (:mod:`foam_md.morse_witten.pair`): as cheap a step as Durian's, a
-  pre-relaxation for Morse-Witten runs (measured against Durian's in
-  docs/benchmarks.md, issue 20).
+  (:mod:`foam_md.morse_witten.pair`): no contact solve, a pre-relaxation
+  for Morse-Witten runs (measured against Durian's in docs/benchmarks.md,
+  issue 20).
 
   Attributes:
     coupling: the mean-field share of the Green's coupling on each facet,

@@ -22,9 +22,10 @@ without coupling, below the convexity limit of every coupling) the force
 grows linearly with that stiffness, so the deep overlaps of a random packing
 stay finite.
 
-A pair energy of this kind costs what Durian's does per step (jax-md's
-``smap``), and a state relaxed with it is much closer to the Morse-Witten
-minimum than one relaxed with harmonic springs (docs/benchmarks.md).
+A pair energy of this kind needs no contact solve (jax-md's ``smap``); a
+step costs about 3 Durian steps (the logarithms and the inversion at every
+pair). As a start for Morse-Witten runs it is measured against Durian's
+springs in docs/benchmarks.md (issue 20).
 """
 from typing import Callable, Sequence
 
