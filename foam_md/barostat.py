@@ -20,7 +20,9 @@ in the scale, with each step a relaxation the scene has compiled once.
 The pressure falls as the box grows (a bracket is found by doubling steps
 in ``log s``); where compressing leaves the model's range (Morse-Witten past
 its limit) before the target is reached, the state returned is the most
-compressed valid one with ``valid = False`` and the reason.
+compressed valid one with ``valid = False`` and the reason; so does a
+target that would need a box thinner than twice the interaction range (its
+minimum image would miss contacts): such a box is not relaxed at all.
 """
 import dataclasses
 from dataclasses import dataclass
@@ -30,6 +32,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from foam_md.deform import Deformable, State
+from foam_md.space import too_thin
 from foam_md.errors import FoamInputError
 
 # relative tolerance on the reached pressure
@@ -98,6 +101,24 @@ def axial_length(box, axis: int) -> float:
   return float(abs(box[along[0], axis]))
 
 
+WHERE = 'equilibrate.pressure'  # how errors name a pressure run
+
+
+def check(scene, axis: Optional[int] = None) -> None:
+  """Refuse a ``scene`` whose box cannot be relaxed to a pressure (free
+  space, an axis the box has no length along, fields or walls that do not
+  follow the scaling), before anything runs; the errors name
+  ``equilibrate.pressure``."""
+  if axis is not None and axis not in (0, 1, 2):
+    raise FoamInputError(f'equilibrate.pressure_axis: expected 0, 1 or 2, got {axis!r}')
+  if not scene.space.periodic:
+    raise FoamInputError(f'{WHERE}: a pressure needs a periodic box (free space has no volume)')
+  if axis is not None:
+    axial_length(scene.space.box, axis)
+  # a growing box: the check needs no new reference
+  Deformable(scene, axis=axis, where=WHERE).check(_gradient(np.exp(FIRST_STEP), axis))
+
+
 def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
                       axis: Optional[int] = None, force: Optional[float] = None,
                       pressure_tol: float = PRESSURE_TOL, max_relaxations: int = MAX_RELAXATIONS,
@@ -123,45 +144,46 @@ def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
   Returns:
     a :class:`PressureState`.
   """
-  if axis is not None and axis not in (0, 1, 2):
-    raise FoamInputError(f'equilibrate.pressure_axis: expected 0, 1 or 2, got {axis!r}')
-  if not scene.space.periodic:
-    raise FoamInputError('equilibrate.pressure: a pressure needs a periodic box (free space has '
-                         'no volume)')
+  check(scene, axis)
   if force is not None:
     if axis is None or pressure is not None:
-      raise FoamInputError('equilibrate.pressure: give a pressure, or an axis and a force')
+      raise FoamInputError(f'{WHERE}: give a pressure, or an axis and a force')
     # dE/dL = -stress_aa V / L, and axial scaling keeps V / L
     box = scene.space.box
     pressure = force * axial_length(box, axis) / abs(np.linalg.det(box))
     where = 'axial force'
   else:
-    where = 'equilibrate.pressure'
+    where = WHERE
   if pressure is None or not np.isfinite(pressure) or not pressure > 0:
     raise FoamInputError(f'{where}: must be > 0, got {pressure!r} (foams only push: a foam at '
                          'zero pressure has unjammed, and any larger box would do)')
-  if axis is not None:
-    axial_length(scene.space.box, axis)
-  body = Deformable(scene, positions, axis=axis, **equilibrate)
+  body = Deformable(scene, positions, axis=axis, where=WHERE, **equilibrate)
   count = [0]
 
   def relax(u):
+    """``(state, ok, pressure, why not ok)`` at the scale ``exp(u)``; a box
+    too thin for the interaction range has no state."""
+    F = _gradient(np.exp(u), axis)
+    thin = too_thin(scene.space.box @ F.T, scene.cutoff)
+    if thin:
+      return None, False, np.nan, f'the box would be too thin: {thin}'
     if count[0] >= max_relaxations:
-      raise FoamInputError(f'equilibrate.pressure: no pressure {pressure:g} within '
+      raise FoamInputError(f'{WHERE}: no pressure {pressure:g} within '
                            f'{max_relaxations} relaxations of the box')
     count[0] += 1
     last = body.reference
-    state = body.relax(_gradient(np.exp(u), axis))
+    state = body.relax(F)
     ok = state.analysis.valid and state.result.stop_reason is None
     if not ok:
       body.reference = last  # the next relaxation starts from the last good state
     value = state.pressure if axis is None else float(state.stress[axis, axis])
-    return state, ok, value
+    return state, ok, value, None if ok else (state.analysis.validity_reason
+                                              or state.result.stop_reason)
 
   def done(value):
     return abs(value - pressure) <= pressure_tol * pressure
 
-  states = {}  # log(scale) -> (state, ok, pressure)
+  states = {}  # log(scale) -> (state, ok, pressure, why not ok)
 
   def record(u):
     states.pop(u, None)  # the last recorded last
@@ -176,21 +198,21 @@ def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
                key=lambda k: abs(states[k][2] - pressure))
 
   def outcome(u, reason=None):
-    state, ok, value = states[u]
+    state, ok, value, why = states[u]
     if not ok:
-      reason = state.analysis.validity_reason or state.result.stop_reason
+      reason = why
     converged = reason is None and state.result.converged and done(value)
     return PressureState(state, pressure, value, axis, float(np.exp(u)), bool(converged),
                          reason is None, reason, count[0])
 
   def search():
     u, step = 0., FIRST_STEP
-    _, ok, value = record(u)
+    _, ok, value, _ = record(u)
     # a start outside the model's range: grow the box until it is inside
     while not ok:
       u += step
       step *= 2
-      _, ok, value = record(u)
+      _, ok, value, _ = record(u)
     if done(value):
       return outcome(u)
     # a bracket: pressure above the target at lo (the smaller box), below at hi
@@ -199,7 +221,7 @@ def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
       while value > pressure:
         u += step
         step *= 2
-        _, ok, value = record(u)
+        _, ok, value, _ = record(u)
         if not ok:
           return outcome(u)
         if value > pressure:
@@ -213,13 +235,14 @@ def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
           step *= 2
         else:  # bisect towards where the model's range ends
           u = 0.5 * (hi + bad)
-        state, ok, value = record(u)
+        state, ok, value, why = record(u)
         if not ok:
           bad = u
           if hi - bad < RANGE_RESOLUTION:
-            return outcome(hi, f"the target pressure {pressure:.6g} is beyond the model's range: "
+            limit = "the model's range" if state is not None else 'what the periodic box allows'
+            return outcome(hi, f'the target pressure {pressure:.6g} is beyond {limit}: '
                                f'the highest pressure of a valid state is {states[hi][2]:.6g} '
-                               f'(more compressed: {state.analysis.validity_reason or state.result.stop_reason})')
+                               f'(more compressed: {why})')
         elif value >= pressure:
           lo = u
           break
@@ -234,7 +257,7 @@ def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
     def residual(u):
       # the bracket's ends are taken as recorded: relaxed again (from another
       # start) a foam may land in another metastable state, of the other sign
-      _, ok, value = states[u] if u in (lo, hi) else record(u)
+      _, ok, value, _ = states[u] if u in (lo, hi) else record(u)
       if not ok or done(value):
         raise Stop
       return value - pressure

@@ -56,7 +56,7 @@ import jax.numpy as jnp
 from foam_md import analysis
 from foam_md.errors import FoamInputError
 from foam_md.scene import Scene
-from foam_md.space import make_space, perpendicular_widths
+from foam_md.space import make_space, too_thin
 from foam_md.walls import wall_distances
 
 MODES = ('simple_shear', 'uniaxial', 'compression')
@@ -158,18 +158,12 @@ def deformed(atoms, F):
   return out
 
 
-def narrowest_width(cell) -> float:
-  """The smallest distance between opposite faces of ``cell`` ``[3, 3]`` (rows)."""
-  return float(perpendicular_widths(cell).min())
-
-
 def check_box_width(cell, cutoff: float, where: str) -> None:
   """A one-line error when a deformed ``cell`` is narrower than twice the
-  interaction range ``cutoff`` (its minimum image would miss contacts)."""
-  width = narrowest_width(cell)
-  if width < 2. * cutoff:
-    raise FoamInputError(f'{where}: the deformed box is too thin: its narrowest width '
-                         f'{width:.4g} is below twice the interaction range {cutoff:.4g}')
+  interaction range ``cutoff`` (:func:`foam_md.space.too_thin`)."""
+  thin = too_thin(cell, cutoff)
+  if thin:
+    raise FoamInputError(f'{where}: the deformed box is too thin: {thin}')
 
 
 # -- a scene under a traced deformation ----------------------------------------
@@ -233,14 +227,17 @@ class Deformable:
     axis: None, or the index of the one axis the deformations scale (a
       neighbour-list reference then shrinks along it alone, so that walls
       along it, a cylinder, stay where they are).
+    where: how errors name what deforms the box (a config key: ``'deform'``,
+      ``'equilibrate.pressure'``).
     equilibrate: arguments of :meth:`Scene.equilibrate` for every relaxation
       (``method``, ``force_tol``, ``max_steps``, ...).
   """
 
-  def __init__(self, scene, positions=None, gradients: Sequence = (), axis=None, **equilibrate):
+  def __init__(self, scene, positions=None, gradients: Sequence = (), axis=None,
+               where: str = 'deform', **equilibrate):
     if not scene.space.periodic:
-      raise FoamInputError('deform: deforming a box needs a periodic scene (free space has no box)')
-    self.base, self.axis, self.settings = scene, axis, equilibrate
+      raise FoamInputError(f'{where}: deforming a box needs a periodic scene (free space has no box)')
+    self.base, self.axis, self.settings, self.where = scene, axis, equilibrate, where
     self.shrink, self.scene = np.eye(3), scene
     for F in gradients:
       self.perturbation(F)
@@ -277,12 +274,13 @@ class Deformable:
       P = F @ np.linalg.inv(S)
     return P
 
-  def check(self, F, where: str = 'deform') -> None:
+  def check(self, F, where: Optional[str] = None) -> None:
     """Refuse a deformation ``F`` that the box or the external terms cannot
     follow: a deformed box too thin for the interaction range, walls that
     are not the same in the deformed frame (only walls the deformation maps
     onto themselves follow it: a cylinder along a compressed axis, planes
     across a sheared one) and fields (cages, gravity)."""
+    where = self.where if where is None else where
     F = check_gradient(F, where)
     b = self.base
     check_box_width(b.space.box @ F.T, b.cutoff, where)

@@ -28,7 +28,7 @@ from foam_md.errors import FoamInputError
 from foam_md.interaction import combine, energy_function
 from foam_md.models import Durian
 from foam_md.neighbors import ALL_PAIRS_MAX, ListKeeper, NeighborPolicy
-from foam_md.space import make_space
+from foam_md.space import make_space, too_thin
 from foam_md.walls import Boundary, check_box, check_inside
 
 
@@ -101,12 +101,11 @@ class Scene:
       neighbor_list = self.n > ALL_PAIRS_MAX
     self.uses_neighbor_list = bool(neighbor_list)
     self.cutoff = self.model.interaction_range(radii)
-    widths = self.space.perpendicular_widths()
-    if widths is not None and widths.min() < 2. * self.cutoff:
-      raise FoamInputError(
-          f'box too small: its narrowest width {widths.min():.4g} is below twice the '
-          f'interaction range {self.cutoff:.4g}; repeat the cell')
+    # a cylinder's own rule first: it names the tube and what it needs
     check_box(self.walls, self.space.box, self.cutoff)
+    thin = None if self.space.box is None else too_thin(self.space.box, self.cutoff)
+    if thin:
+      raise FoamInputError(f'box too small: {thin}; repeat the cell')
     policy = (NeighborPolicy.for_space(self.space, self.cutoff, skin)
               if self.uses_neighbor_list else None)
     self.parts = self.model.build(self.space, radii, self.walls, policy, self.free)

@@ -14,6 +14,7 @@ the Python API object and what ``results.json`` records (``to_dict``).
 import functools
 import math
 import re
+import sys
 import typing
 
 import msgspec
@@ -28,15 +29,24 @@ def _hints(cls) -> dict:
 
 
 def _non_finite(value, where):
-  """``(where, number)`` of the first NaN or infinity in ``value`` (nested
-  lists), or None."""
+  """``(where, number)`` of the first NaN, infinity or denormal number in
+  ``value`` (nested lists), or None."""
   if isinstance(value, float):
-    return None if math.isfinite(value) else (where, value)
+    return None if math.isfinite(value) and not 0. < abs(value) < sys.float_info.min else (
+        where, value)
   for n, x in enumerate(value if isinstance(value, (list, tuple)) else ()):
     found = _non_finite(x, f'{where}[{n}]')
     if found:
       return found
   return None
+
+
+def non_finite_message(where: str, value: float) -> str:
+  """The one line on a number :func:`_non_finite` found."""
+  if math.isfinite(value):  # a denormal: arithmetic on it loses its digits or overflows
+    return (f'{where}: expected 0 or a number of magnitude at least {sys.float_info.min:.3g}, '
+            f'got {value!r} (a denormal number)')
+  return f'{where}: expected a finite number, got {value!r}'
 
 
 def _builtin(value):
@@ -70,7 +80,7 @@ class Params(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         raise FoamInputError(message(error, hint, value, where)) from None
       bad = _non_finite(getattr(self, name), where)
       if bad:
-        raise FoamInputError(f'{bad[0]}: expected a finite number, got {bad[1]!r}')
+        raise FoamInputError(non_finite_message(*bad))
 
   @property
   def where(self) -> str:

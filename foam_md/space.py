@@ -69,6 +69,23 @@ def perpendicular_widths(cell) -> np.ndarray:
                             np.linalg.norm(np.cross(a, b))])
 
 
+# A box exactly twice the interaction range wide is fine (a pair at the
+# cutoff exerts no force); this relative tolerance keeps the round-off of a
+# computed width from refusing it.
+WIDTH_RTOL = 1e-12
+
+
+def too_thin(cell, cutoff: float) -> Optional[str]:
+  """Why a periodic ``cell`` ``[3, 3]`` (rows) is too thin for interactions
+  of range ``cutoff`` (its minimum image would miss contacts: a width below
+  twice the range), or None."""
+  width = float(perpendicular_widths(cell).min())
+  if width >= 2. * cutoff * (1. - WIDTH_RTOL):
+    return None
+  return (f'its narrowest width {width:.10g} is below twice the interaction range '
+          f'(2 x {cutoff:.10g} = {2. * cutoff:.10g})')
+
+
 def free_space() -> Space:
   displacement, shift = jmd_space.free()
   return Space(displacement, shift, None, True)

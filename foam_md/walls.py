@@ -15,7 +15,7 @@ coordinates and are not wrapped by periodic boundaries.
   the line ``center + t axis``; ``s_i = R_c - rho_i`` with ``rho_i`` the
   centre's distance from the axis, direction radially outwards.
 """
-from typing import Annotated, Sequence
+from typing import Annotated, Optional, Sequence
 
 import msgspec
 import numpy as np
@@ -155,12 +155,14 @@ def check_inside(positions, radii, walls: Sequence[Boundary]) -> None:
         f'normal = [{normal}], offset = {wall.offset:.6g})')
 
 
-def check_box(walls: Sequence[Boundary], box, cutoff: float) -> None:
+def check_box(walls: Sequence[Boundary], box, cutoff: float, cause: Optional[str] = None) -> None:
   """Raise unless every cylinder fits a periodic ``box`` ``[3, 3]`` (rows):
   the box orthorhombic with the axis along one side, the tube inside the
   cell across it (centres are wrapped into the cell; a tube crossing the
   cell's faces would cut through wrapped bubbles) and the cell wider than
-  ``2 R_c + cutoff`` across it (no bubble meets a lateral image)."""
+  ``2 R_c + cutoff`` across it (no bubble meets a lateral image).
+  ``cause``: what made the box (e.g. ``'deform.gradient'``), named where the
+  box, not the cylinder, is what does not fit."""
   if box is None:
     return
   box = np.asarray(box, float)
@@ -168,10 +170,15 @@ def check_box(walls: Sequence[Boundary], box, cutoff: float) -> None:
     if not isinstance(wall, Cylinder):
       continue
     sides = np.diag(box)
-    along = np.flatnonzero(np.isclose(np.abs(wall.axis), 1., rtol=0, atol=1e-12))
-    if not np.allclose(box, np.diag(sides)) or len(along) != 1:
+    if not np.allclose(box, np.diag(sides)):
       raise FoamInputError(
-          f'cylinder {w}: in a periodic box the axis must lie along a side of an '
+          f'{cause + ": makes" if cause else "cylinder " + str(w) + ": in"} a triclinic box '
+          f'(cell {np.round(box, 6).tolist()}); cylinder {w} needs an orthorhombic box, its '
+          'axis along a side')
+    along = np.flatnonzero(np.isclose(np.abs(wall.axis), 1., rtol=0, atol=1e-12))
+    if len(along) != 1:
+      raise FoamInputError(
+          f'cylinder {w}: in a periodic box the axis must lie along a side of the '
           f'orthorhombic box, got axis = {list(wall.axis)}')
     for k in set(range(3)) - {int(along[0])}:
       low, high = wall.center[k] - wall.radius, wall.center[k] + wall.radius

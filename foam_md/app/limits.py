@@ -6,6 +6,8 @@ a one-line error naming its key instead of a NaN, a traceback or an abort.
 """
 import math
 
+import numpy as np
+
 from foam_md.errors import FoamInputError
 from foam_md.neighbors import ALL_PAIRS_MAX
 
@@ -61,6 +63,18 @@ def check_magnitudes(value, where, key):
     if abs(value) > bound:
       raise FoamInputError(f'{where}: must be at most {bound:g}{what} in magnitude, '
                            f'got {value:g}')
+
+
+def check_lengths(positions, cell, where: str) -> None:
+  """Raise where a structure built, or deformed, by ``where`` has a
+  coordinate ``[n, 3]`` or a ``cell`` ``[3, 3]`` entry (None in free space)
+  beyond LENGTH_MAX: the bound on the config's own lengths, for what they
+  become."""
+  for what, values in (('a bubble centre', positions), ('the box', cell)):
+    largest = 0. if values is None else float(np.max(np.abs(values), initial=0.))
+    if not largest <= LENGTH_MAX:
+      raise FoamInputError(f'{where}: makes {what} {largest:g} R0 long; lengths must be at most '
+                           f'{LENGTH_MAX:g} R0 in magnitude')
 
 
 def check_size(cfg, n: int, box_sides, key: str) -> None:

@@ -29,11 +29,12 @@ from foam_md import barostat, bubbles, columnar, deform, mechanics, order, preci
 from foam_md.io import outputs
 from foam_md.app.config import Config, File, Random, Sweep
 from foam_md.errors import FoamInputError
-from foam_md.app.limits import check_size
+from foam_md.app.limits import check_lengths, check_size
 from foam_md.equilibrate import Result
 from foam_md.observers import Observer
 from foam_md.models import Durian
 from foam_md.scene import Scene
+from foam_md.walls import Boundary, check_box
 
 # A pre-relaxation only has to bring a random start within the Morse-Witten
 # range, not to converge: 100 (float64) and 10 (float32) times the force
@@ -91,9 +92,13 @@ def build_scene(cfg: Config, liquid_fraction: Optional[float] = None,
                'structure.path')
   if cfg.deform.gradient is not None:
     atoms = deform.deformed(atoms, cfg.deform.gradient)
-    if atoms.pbc.any():
-      deform.check_box_width(np.asarray(atoms.cell), cfg.model.interaction_range(
-          bubbles.to_arrays(atoms)[1]), 'deform.gradient')
+    cell = np.asarray(atoms.cell) if atoms.pbc.any() else None
+    check_lengths(atoms.positions, cell, 'deform.gradient')
+    if cell is not None:
+      cutoff = cfg.model.interaction_range(bubbles.to_arrays(atoms)[1])
+      check_box([e for e in cfg.external if isinstance(e, Boundary)], cell, cutoff,
+                cause='deform.gradient')
+      deform.check_box_width(cell, cutoff, 'deform.gradient')
   eq = cfg.equilibrate
   fixed = {} if cfg.structure.fixed is None else {'fixed': cfg.structure.fixed}
   return Scene.from_atoms(atoms, model=cfg.model, externals=cfg.external,
@@ -251,6 +256,11 @@ def _frame(writer, scene: Scene, state) -> None:
   writer.write(state.result.steps, state.positions, state.forces, state.analysis.energy['total'])
 
 
+def _pressure_axis(cfg: Config) -> Optional[int]:
+  axis = cfg.equilibrate.pressure_axis
+  return None if axis is None else 'xyz'.index(axis)
+
+
 def run_pressure(cfg: Config, out: Path, scene: Scene, log: Callable = print,
                  interrupt: Optional[Interrupt] = None):
   """Relax the box and the bubbles to ``[equilibrate] pressure``
@@ -261,7 +271,7 @@ def run_pressure(cfg: Config, out: Path, scene: Scene, log: Callable = print,
   t = time.perf_counter()
   outcome = barostat.relax_at_pressure(
       scene, positions, pressure=eq.pressure,
-      axis=None if eq.pressure_axis is None else 'xyz'.index(eq.pressure_axis),
+      axis=_pressure_axis(cfg),
       pressure_tol=eq.pressure_tol, stop=interrupt and (lambda: interrupt.reason),
       observers=[interrupt.observer()] if interrupt else [], **_settings(cfg))
   timings = {'first_run_with_compile': time.perf_counter() - t}
@@ -333,7 +343,9 @@ def path_body(cfg: Config, scene: Scene) -> deform.Deformable:
   path = cfg.deform.path()
   body = deform.Deformable(scene, gradients=path, **_settings(cfg))
   for amplitude, F in zip(cfg.deform.amplitudes, path):
-    body.check(F, f'deform.amplitudes: at {amplitude:g}')
+    where = f'deform.amplitudes: at {amplitude:g}'
+    check_lengths(scene.positions @ F.T, scene.space.box @ F.T, where)
+    body.check(F, where)
   return body
 
 
@@ -361,8 +373,8 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
   # the scene is built before the run directory is touched: bad input changes nothing
   scene = build_scene(cfg.point(0) if sweep.parameter else cfg, base=base)
   body = path_body(cfg, scene) if cfg.deform.mode is not None else None
-  if cfg.equilibrate.pressure is not None and not scene.space.periodic:
-    raise FoamInputError('equilibrate.pressure: needs a periodic box (free space has no volume)')
+  if cfg.equilibrate.pressure is not None:
+    barostat.check(scene, _pressure_axis(cfg))
   if cfg.analysis.moduli:
     mechanics.check_scene(scene)  # the scene's own refusals, before anything runs
   timings = {'structure': time.perf_counter() - t}

@@ -39,6 +39,7 @@ every prefix of it readable (see :class:`TrajectoryWriter` for how).
 unless ``overwrite`` is set.
 """
 import csv
+import errno
 import io
 import json
 import math
@@ -62,6 +63,8 @@ from foam_md.errors import FoamInputError
 RUN_FILES = ('results.json', 'history.csv', 'trajectory.extxyz', 'trajectory.gsd', 'sweep.csv',
              'convergence.png', 'structure.png', 'summary.png', 'order.png',
              'stress_strain.png')
+# the longest file name (bytes) of Linux's file systems (ext4, xfs, btrfs, tmpfs)
+NAME_MAX = 255
 # the trajectory formats, by file extension
 TRAJECTORY_FORMATS = {'.extxyz': 'extxyz', '.gsd': 'gsd'}
 DEFAULT_TRAJECTORY = 'trajectory.extxyz'
@@ -72,11 +75,20 @@ GSD_TYPES = ('free', 'fixed')
 def trajectory_file(value) -> Optional[str]:
   """The trajectory's file name for ``[output] trajectory``: ``True`` is
   ``trajectory.extxyz``, ``False`` none, a string a file name in the run
-  directory whose extension (``.extxyz`` or ``.gsd``) picks the format."""
+  directory whose extension (``.extxyz`` or ``.gsd``) picks the format.
+  A name no file system takes (a NUL character, more than ``NAME_MAX``
+  bytes) is refused here; what the run directory's own file system refuses,
+  by :func:`prepare_run_dir`."""
   if value is True:
     return DEFAULT_TRAJECTORY
   if value is False:
     return None
+  if '\0' in value:
+    raise FoamInputError(f'output.trajectory: {value!r} holds a NUL character, which no file '
+                         'name can')
+  if len(os.fsencode(value)) > NAME_MAX:
+    raise FoamInputError(f'output.trajectory: the name is {len(os.fsencode(value))} bytes long; '
+                         f'file names have at most {NAME_MAX}')
   name = Path(value)
   if name.name != value or name.name in ('.', '..'):
     raise FoamInputError(f'output.trajectory: {value!r} must be a file name in the run '
@@ -100,8 +112,13 @@ def trajectory_format(path) -> str:
 def prepare_run_dir(path, overwrite=False, files=()) -> Path:
   """Create the run directory; refuse if it holds outputs (``RUN_FILES``
   and the further names in ``files``, e.g. the run's trajectory) and not
-  ``overwrite``."""
+  ``overwrite``. What the operating system refuses (a folder below a regular
+  file, one it does not let us create or write in, a name its file system
+  does not take) is a one-line error naming the path, and the folders this
+  call made are removed again: a refused run leaves nothing behind."""
   path = Path(path)
+  if '\0' in str(path):
+    raise FoamInputError(f'--out {str(path)!r}: holds a NUL character, which no path can')
   if path.exists() and not path.is_dir():
     raise FoamInputError(f'{path}: exists and is not a directory')
   names = dict.fromkeys([*RUN_FILES, *(f for f in files if f)])
@@ -109,7 +126,28 @@ def prepare_run_dir(path, overwrite=False, files=()) -> Path:
   if existing and not overwrite:
     raise FoamInputError(f'{path}: already holds {", ".join(existing)}; '
                          'use --force to overwrite or choose another --out')
-  path.mkdir(parents=True, exist_ok=True)
+  made = []  # the folders this call creates, outermost first
+  try:
+    for folder in [*reversed(path.parents), path]:
+      if folder.exists() and not folder.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, 'is a file, not a folder', str(folder))
+      if not folder.is_dir():
+        folder.mkdir()
+        made.append(folder)
+    # what the run will write: every name is created once (and removed), so that
+    # a read-only or full file system, or a name it refuses, fails here
+    for name in names:
+      if name not in existing:
+        os.close(os.open(path / name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+        os.unlink(path / name)
+  except OSError as error:
+    for folder in reversed(made):
+      try:
+        folder.rmdir()
+      except OSError:
+        pass  # something else wrote there meanwhile: leave it
+    where = error.filename if error.filename is not None else path
+    raise FoamInputError(f'{where}: {error.strerror or error} (--out {path})') from None
   for f in existing:
     (path / f).unlink()
   return path
