@@ -171,6 +171,12 @@ class Scene:
     valid, reason, _ = self.evaluate(R, neighbor, **energy_kwargs).report.validity(self.radii)
     return None if valid else f'left the {self.model.where} range: {reason}'
 
+  def outside_range(self, R, **energy_kwargs):
+    """None, or why positions ``R`` ``[n, 3]`` lie outside the model's range
+    of validity (a start there would be integrated with forces the model
+    does not define); always None for a model without such a range."""
+    return self._left_range(R, None, energy_kwargs) if self.parts.range_limited else None
+
   def _analysis_list(self, neighbor):
     # the minimiser's own list, when it leaves pairs out, is no use to the analysis
     return neighbor if self.parts.minimised_neighbor_fn is self.neighbor_fn else None

@@ -20,7 +20,8 @@ from foam_md.equilibrate import MAX_REGROWTHS, STOP_REASONS, Equilibrator, LEFT_
 from foam_md.external import HarmonicCage
 from foam_md.interaction import Interaction
 from foam_md.models import Durian, MorseWitten
-from foam_md.app.runner import run_config, start_positions
+from foam_md.app.runner import check_start, run_config, start_positions
+from foam_md.errors import FoamInputError
 from foam_md.scene import Scene
 
 PAIR = """
@@ -93,11 +94,25 @@ def test_prerelax_brings_a_deep_overlap_into_the_model():
   assert len(lines) == 1 and lines[0].startswith('pre-relaxed with Durian springs')
   np.testing.assert_allclose(np.abs(R[:, 0]), DURIAN_R(0.7), atol=1e-7)
   np.testing.assert_array_equal(scene.positions, [[-0.4, 0., 0.], [0.4, 0., 0.]])
-  # off: the start is kept; "auto" pre-relaxes random packings only
-  for setting in ('false', '"auto"'):
-    off = config.loads(text.replace('prerelax = true', f'prerelax = {setting}'))
-    assert start_positions(scene, off, log=lines.append) is scene.positions
-  assert len(lines) == 1
+  # "auto" pre-relaxes random packings and starts outside the model's range
+  auto = config.loads(text.replace('prerelax = true', 'prerelax = "auto"'))
+  np.testing.assert_allclose(np.abs(start_positions(scene, auto, log=lines.append)[:, 0]),
+                             DURIAN_R(0.7), atol=1e-7)
+  assert lines[1].startswith("the start is outside the model's range (left the morse_witten")
+  assert lines[2].startswith('pre-relaxed with Durian springs')
+  # off: the start is kept, and refused before the run (no forces to integrate there)
+  off = config.loads(text.replace('prerelax = true', 'prerelax = false'))
+  assert start_positions(scene, off, log=lines.append) is scene.positions
+  with pytest.raises(FoamInputError, match=r'^equilibrate.prerelax: false, but the start is '
+                                           r'outside the morse_witten range \(left the'):
+    check_start(scene, off)
+  assert len(lines) == 3
+  # a start inside the range is kept by "auto" and accepted with false
+  inside = Scene(np.array([[-0.9, 0., 0.], [0.9, 0., 0.]]), 1.0, model=MorseWitten(),
+                 externals=[HarmonicCage(r0=0.7)])
+  assert start_positions(inside, auto, log=lines.append) is inside.positions
+  check_start(inside, off)
+  assert len(lines) == 3
 
 
 def test_force_replaces_render_and_export_outputs(tmp_path, capsys):

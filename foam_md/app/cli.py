@@ -15,6 +15,7 @@ imported only by the command that needs them, so ``foam-md --help`` is
 instant.
 """
 import argparse
+import functools
 import os
 import signal
 import sys
@@ -93,6 +94,24 @@ def enable_compilation_cache() -> None:
   jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.2)
 
 
+def _os_refusals(command):
+  """A read-back command (render, export, plot) whose reading or writing the
+  operating system refuses (an output below a regular file, an unwritable
+  folder, an unreadable file) ends with one line naming the path."""
+  @functools.wraps(command)
+  def wrapped(args):
+    try:
+      return command(args)
+    except OSError as error:
+      where = error.filename if error.filename is not None else args.out
+      why = error.strerror or str(error)
+      if isinstance(error, FileExistsError) and not Path(where).is_dir():
+        why = 'is a file, not a folder'  # met where a folder of the output's path should be
+      raise FoamInputError(f'{where}: {why}') from None
+  return wrapped
+
+
+@_os_refusals
 def _render(args):
   from foam_md.viz import render
   path = render.render_path(args.source, args.out, backend=args.backend,
@@ -102,14 +121,18 @@ def _render(args):
   return 0
 
 
+@_os_refusals
 def _export(args):
   from foam_md.viz import render, shapes
-  path = shapes.export_scene(render.load_scene(args.source), args.out, overwrite=args.force,
-                             subdivisions=args.subdivisions, capped=not args.uncapped)
+  scene = render.load_scene(args.source)
+  with render.naming(scene, args.out):
+    path = shapes.export_scene(scene, args.out, overwrite=args.force,
+                               subdivisions=args.subdivisions, capped=not args.uncapped)
   print(f'wrote {path}')
   return 0
 
 
+@_os_refusals
 def _plot(args):
   from foam_md.viz import plots
   paths = plots.plot_run(args.run_dir, args.out, overwrite=args.force)

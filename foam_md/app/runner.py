@@ -109,15 +109,20 @@ def start_positions(scene: Scene, cfg: Config, log: Callable = print,
                     interrupt: Optional[Interrupt] = None) -> np.ndarray:
   """Where a run of ``scene`` starts: its positions, relaxed first with Durian
   springs where the model has a range of validity and the start may lie far
-  outside it (random packings overlap deeply; the Morse-Witten contact
-  equations have no solution there). ``prerelax = "auto"`` does it for
-  random packings. ``scene`` is not changed; ``interrupt`` stops the
-  pre-relaxation too."""
+  outside it (random packings overlap deeply, a structure may be built
+  crushed; the Morse-Witten contact equations have no solution there).
+  ``prerelax = "auto"`` does it for random packings and for a start outside
+  the range (:func:`check_start` refuses such a start with ``prerelax =
+  false``). ``scene`` is not changed; ``interrupt`` stops the pre-relaxation
+  too."""
   wanted = cfg.equilibrate.prerelax
-  if wanted == 'auto':
-    wanted = isinstance(cfg.structure, Random)
   if not wanted or not scene.parts.range_limited:
     return scene.positions
+  if wanted == 'auto' and not isinstance(cfg.structure, Random):
+    outside = scene.outside_range(scene.positions)
+    if outside is None:
+      return scene.positions
+    log(f'the start is outside the model\'s range ({outside}): pre-relaxing it')
   durian = Scene(scene.positions, scene.radii, scene.space.box, Durian(), scene.externals,
                  ~scene.free, scene.uses_neighbor_list, scene.skin)
   result = durian.equilibrate(
@@ -126,6 +131,18 @@ def start_positions(scene: Scene, cfg: Config, log: Callable = print,
       observers=[interrupt.observer()] if interrupt else ())
   log(f'pre-relaxed with Durian springs: {result.steps} steps, max force {result.max_force:.2e}')
   return np.asarray(result.position)
+
+
+def check_start(scene: Scene, cfg: Config) -> None:
+  """Refuse a start outside the model's range of validity that the config
+  does not let :func:`start_positions` pre-relax (``prerelax = false``):
+  the model defines no forces there to integrate."""
+  if cfg.equilibrate.prerelax is False:
+    outside = scene.outside_range(scene.positions)
+    if outside is not None:
+      raise FoamInputError(f'equilibrate.prerelax: false, but the start is outside the '
+                           f'{scene.model.where} range ({outside}); set prerelax = "auto" or '
+                           'true to relax it with Durian springs first')
 
 
 def _settings(cfg: Config) -> dict:
@@ -375,6 +392,7 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
   body = path_body(cfg, scene) if cfg.deform.mode is not None else None
   if cfg.equilibrate.pressure is not None:
     barostat.check(scene, _pressure_axis(cfg))
+  check_start(scene, cfg)
   if cfg.analysis.moduli:
     mechanics.check_scene(scene)  # the scene's own refusals, before anything runs
   timings = {'structure': time.perf_counter() - t}

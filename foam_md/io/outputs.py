@@ -399,8 +399,18 @@ def read_trajectory(path, index=slice(None)):
   path = Path(path)
   if not path.is_file():
     raise FoamInputError(f'{path}: file missing')
-  if trajectory_format(path) == 'gsd':
-    return _read_gsd(path, index)
+  frames = _read_gsd(path, index) if trajectory_format(path) == 'gsd' else _read_extxyz(path, index)
+  for k, atoms in enumerate([frames] if isinstance(frames, Atoms) else frames):
+    # a damaged file's NaN would reach plots and meshes as a traceback
+    for what, values in (('positions', atoms.positions), ('radius', atoms.arrays['radius']),
+                         ('cell', atoms.cell.array)):
+      if not np.all(np.isfinite(values)):
+        frame = index if isinstance(frames, Atoms) else k
+        raise FoamInputError(f'{path}: frame {frame} has non-finite {what}')
+  return frames
+
+
+def _read_extxyz(path, index):
   try:
     frames = ase.io.read(path, index=index, format='extxyz')
   except IndexError:

@@ -27,6 +27,7 @@ import os
 import subprocess
 import sys
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -86,15 +87,16 @@ def render_path(source, out, backend='auto', subdivisions=3, capped=True, overwr
   out = Path(out)
   options = _checked_options(out, backend, cross_section, overwrite, kw)
   scene = load_scene(source)
-  meshes = scene_meshes(scene, subdivisions=subdivisions, capped=capped)
-  if not meshes:
-    raise FoamInputError(f'{source}: no bubbles to draw')
-  walls = _walls(scene)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  if cross_section is not None:
-    _draw_section(meshes, walls, out, cross_section, options)
-  else:
-    _draw_3d(scene, meshes, walls, out, backend, options)
+  with naming(scene, out):
+    meshes = scene_meshes(scene, subdivisions=subdivisions, capped=capped)
+    if not meshes:
+      raise FoamInputError(f'{source}: no bubbles to draw')
+    walls = _walls(scene)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if cross_section is not None:
+      _draw_section(meshes, walls, out, cross_section, options)
+    else:
+      _draw_3d(scene, meshes, walls, out, backend, options)
   return out
 
 
@@ -160,20 +162,36 @@ def load_scene(source):
     raise FoamInputError(f'{path}: file missing')
   suffix = path.suffix.lower()
   if suffix == '.json':
-    return _read_results(path)
+    return {**_read_results(path), 'source': str(path)}
   if suffix not in ('.extxyz', '.xyz', '.gsd'):
     raise FoamInputError(f'{path}: not a results.json or trajectory (.extxyz, .gsd)')
   frame = read_frame(path, -1)
-  scene = {'model': 'durian', 'contacts': [], 'walls': [], **frame}
+  scene = {'model': 'durian', 'contacts': [], 'walls': [], **frame, 'source': str(path)}
   beside = path.with_name('results.json')
   if beside.is_file():
     results = _read_results(beside)
     if len(results['radii']) != len(frame['radii']):
       raise FoamInputError(f'{beside}: {len(results["radii"])} bubbles, but {path} has '
                            f'{len(frame["radii"])}')
+    # what can still be wrong (walls, contacts) comes from the results.json
     scene.update(model=results['model'], contacts=results.get('contacts') or [],
-                 walls=results.get('walls') or [])
+                 walls=results.get('walls') or [], source=str(beside))
   return scene
+
+
+@contextmanager
+def naming(scene: dict, out):
+  """Errors in the content of a scene of :func:`load_scene` (a wall, a
+  contact, a bubble the meshes cannot take) name the file it came from
+  (``scene['source']``) instead of "results"; those on the output file
+  ``out`` name it already."""
+  try:
+    yield
+  except FoamInputError as error:
+    source = scene.get('source') if isinstance(scene, dict) else None
+    if source is None or str(error).startswith((source, str(out))):
+      raise
+    raise FoamInputError(f'{source}: {str(error).removeprefix("results: ")}') from None
 
 
 def read_frame(path, index):
