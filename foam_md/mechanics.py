@@ -160,16 +160,17 @@ class Moduli:
             'converged': self.converged, 'rattlers': self.rattlers}
 
 
-def check_scene(scene):
-  """Raise (one line) unless ``scene`` has moduli to compute: a periodic box
-  without walls, external fields or fixed bubbles."""
+def check_scene(scene, where: str = 'moduli'):
+  """Raise (one line, named ``where``: a config names its key,
+  ``analysis.moduli``) unless ``scene`` has moduli to compute: a periodic
+  box without walls, external fields or fixed bubbles."""
   if not scene.space.periodic:
-    raise FoamInputError('moduli: the scene is in free space; elastic moduli need a periodic box')
+    raise FoamInputError(f'{where}: the scene is in free space; elastic moduli need a periodic box')
   if scene.externals:
-    raise FoamInputError('moduli: the scene has walls or external fields; elastic moduli are '
+    raise FoamInputError(f'{where}: the scene has walls or external fields; elastic moduli are '
                          'those of a bulk periodic foam, without them')
   if not np.all(scene.free):
-    raise FoamInputError('moduli: the scene has fixed bubbles; elastic moduli are those of a '
+    raise FoamInputError(f'{where}: the scene has fixed bubbles; elastic moduli are those of a '
                          'foam whose bubbles all relax')
 
 

@@ -367,7 +367,8 @@ def path_body(cfg: Config, scene: Scene) -> deform.Deformable:
 
 
 def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = print,
-               config_path=None, client=None, compilation_cache: bool = False) -> dict:
+               config_path=None, client=None, compilation_cache: bool = False,
+               interrupt: Optional[Interrupt] = None) -> dict:
   """Run a config, writing into ``out_dir``; returns the results.
 
   Args:
@@ -380,6 +381,8 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
       (:mod:`foam_md.app.tasks`; resumable) instead of one after another here.
     compilation_cache: the tasks' processes use the persistent compilation
       cache (:func:`foam_md.app.cli.enable_compilation_cache`).
+    interrupt: what stops the run (default an :class:`Interrupt` of this
+      process's signals; a sweep's point in a worker gets the sweep's).
   """
   if client is not None:
     from foam_md.app import tasks
@@ -394,11 +397,11 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
     barostat.check(scene, _pressure_axis(cfg))
   check_start(scene, cfg)
   if cfg.analysis.moduli:
-    mechanics.check_scene(scene)  # the scene's own refusals, before anything runs
+    mechanics.check_scene(scene, 'analysis.moduli')  # before anything runs
   timings = {'structure': time.perf_counter() - t}
   out = outputs.prepare_run_dir(out_dir, overwrite, files=[cfg.output.trajectory_file])
   # the handlers stay until results.json is written: a signal never cuts an output
-  with Interrupt() as interrupt:
+  with interrupt or Interrupt() as interrupt:
     if body is not None:
       results, history, run_timings = run_path(cfg, out, scene, body, log, interrupt)
     elif cfg.equilibrate.pressure is not None:

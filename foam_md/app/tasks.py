@@ -29,9 +29,22 @@ only the point it runs) and ``allowed-failures`` 0 (a point whose worker
 died is failed at once, not retried on another; the rerun retries it): then
 a dying worker takes only its own point with it. Give an existing
 cluster's scheduler the same two settings for the same guarantee.
+
+A SIGINT or SIGTERM stops the sweep as it stops a serial one: the local
+cluster's workers ignore the terminal's SIGINT (no worker traceback, no
+worker dying with its point), the sweep writes the signal's name to
+``points/stop``, the points running stop at their next chunk end (their
+``results.json`` says ``interrupted``), those not started end at once, and
+the sweep waits for them (at most ``STOP_WAIT`` s) before it reports each
+point as what its ``results.json`` says. ``--scheduler`` must be an address
+such as ``tcp://host:8786``, answering within ``CONNECT_TIMEOUT`` s;
+``--workers`` at most :func:`max_workers`.
 """
 import json
 import logging
+import os
+import resource
+import signal
 import sys
 import time
 import traceback
@@ -39,6 +52,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Optional
 
+import distributed
 import msgspec
 import numpy as np
 
@@ -46,10 +60,20 @@ from foam_md import bubbles
 
 from foam_md.io import outputs
 from foam_md.app.config import Config
+from foam_md.app.runner import Interrupt
 from foam_md.equilibrate import History
 from foam_md.errors import FoamInputError
 
 POINTS = 'points'
+STOP = 'stop'  # points/stop: the signal that interrupted the sweep
+NOT_RUN = 'not run (interrupted)'
+# how long a connection to --scheduler may take, and how long an interrupted
+# sweep waits for its running points to stop at a chunk end (s)
+CONNECT_TIMEOUT = 10
+STOP_WAIT = 60
+# file descriptors a local worker takes (its nanny's and its own sockets,
+# pipes, the scheduler's end): a rough upper estimate
+WORKER_FDS = 64
 # a local cluster's scheduler settings (see the module docstring)
 SCHEDULER_SETTINGS = {'distributed.scheduler.worker-saturation': 1.0,
                       'distributed.scheduler.allowed-failures': 0}
@@ -64,24 +88,97 @@ def check(cfg: Config) -> None:
                          'drop batch or --workers/--scheduler')
 
 
+def max_workers() -> int:
+  """The most ``--workers`` a local cluster may have: the CPUs this process
+  may use (a worker is a process with one thread) and the file descriptors
+  it may open (WORKER_FDS a worker; the soft limit is raised to the hard one
+  first)."""
+  soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+  if hard != resource.RLIM_INFINITY and soft < hard:
+    try:
+      resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+      soft = hard
+    except (ValueError, OSError):
+      pass
+  cpus = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count()
+  fds = soft // WORKER_FDS if soft != resource.RLIM_INFINITY else cpus
+  return max(1, min(cpus or 1, fds))
+
+
+def check_scheduler(address: str) -> None:
+  """Refuse a ``--scheduler`` that is not an address such as ``tcp://host:8786``."""
+  from distributed.comm.addressing import parse_address, parse_host_port
+  try:
+    scheme, location = parse_address(address, strict=True)
+    if scheme in ('tcp', 'tls'):
+      parse_host_port(location)  # a port is required
+    elif scheme not in ('inproc', 'ucx', 'ws', 'wss'):
+      raise ValueError(f'unknown protocol {scheme!r}')
+  except (ValueError, TypeError) as error:
+    raise FoamInputError(f'--scheduler: {address!r} is not a Dask scheduler address such as '
+                         f'tcp://host:8786 ({error})') from None
+
+
+class IgnoreInterrupts(distributed.WorkerPlugin):
+  """A worker plugin: the terminal's SIGINT reaches the local workers too (one
+  process group); the sweep stops them itself (see the module docstring).
+  ``setup`` runs in the worker's event loop, its main thread."""
+
+  def setup(self, worker):
+    import threading
+    if threading.current_thread() is threading.main_thread():
+      signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @contextmanager
 def connect(workers: Optional[int] = None, scheduler: Optional[str] = None):
   """A ``distributed.Client`` of a new local cluster of ``workers`` processes
   (one thread each), or of the cluster at ``scheduler``; closed on exit."""
   import dask
-  import distributed
   if scheduler is not None:
-    with distributed.Client(scheduler) as client:
+    check_scheduler(scheduler)
+    try:
+      client = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT)
+    except (OSError, TimeoutError) as error:
+      raise FoamInputError(f'--scheduler: no Dask scheduler answered at {scheduler} within '
+                           f'{CONNECT_TIMEOUT} s ({type(error).__name__})') from None
+    with client:
       yield client
     return
-  if workers is None or workers < 1:
-    raise FoamInputError(f'--workers: must be >= 1, got {workers}')
+  bound = max_workers()
+  if workers is None or not 1 <= workers <= bound:
+    raise FoamInputError(f'--workers: must be between 1 and {bound} (the CPUs and file '
+                         f'descriptors this process may use), got {workers}')
   with dask.config.set(SCHEDULER_SETTINGS):
-    # silence_logs: a point's failure is reported by the sweep, not by the nanny's warnings
-    with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                  dashboard_address=None, silence_logs=logging.ERROR) as cluster:
-      with distributed.Client(cluster) as client:
-        yield client
+    # the workers start with SIGINT ignored (inherited), restarted ones by the plugin
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+      # silence_logs: a point's failure is reported by the sweep, not by the nanny's warnings
+      cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                         dashboard_address=None, silence_logs=logging.ERROR)
+    finally:
+      signal.signal(signal.SIGINT, previous)
+    with cluster, distributed.Client(cluster) as client:
+      client.register_plugin(IgnoreInterrupts(), name='foam-md-ignore-interrupts')
+      yield client
+
+
+class PointInterrupt(Interrupt):
+  """A point's :class:`~foam_md.app.runner.Interrupt` in a worker (which
+  gets no signal): the sweep's, read from its stop file."""
+
+  def __init__(self, stop: Path):
+    super().__init__()
+    self.stop = Path(stop)
+
+  @property
+  def reason(self) -> Optional[str]:
+    if self.signal is None and self.stop.is_file():
+      try:
+        self.signal = signal.Signals[self.stop.read_text().strip()]
+      except (OSError, KeyError):
+        self.signal = signal.SIGINT
+    return super().reason
 
 
 def point_dir(out: Path, index: int) -> Path:
@@ -115,6 +212,9 @@ def run_point(cfg: Config, index: int, out: Path, config_path=None,
   error's line; an error is also written to the point's ``results.json``."""
   if read_point(out, cfg, index) is not None:
     return 'skipped'
+  interrupt = PointInterrupt(Path(out) / POINTS / STOP)
+  if interrupt.reason:
+    return NOT_RUN
   import jax
   from foam_md.app import cli, runner
   jax.config.update('jax_enable_x64', not cfg.equilibrate.float32)
@@ -122,8 +222,9 @@ def run_point(cfg: Config, index: int, out: Path, config_path=None,
     cli.enable_compilation_cache()
   point = cfg.point(index)
   try:
-    runner.run_config(point, point_dir(out, index), overwrite=True, log=lambda line: None,
-                      config_path=config_path)
+    results = runner.run_config(point, point_dir(out, index), overwrite=True,
+                                log=lambda line: None, config_path=config_path,
+                                interrupt=interrupt)
   except Exception as error:  # a point's failure is its own: reported, the sweep goes on
     line = f'{type(error).__name__}: {error}'
     point_dir(out, index).mkdir(parents=True, exist_ok=True)
@@ -131,13 +232,13 @@ def run_point(cfg: Config, index: int, out: Path, config_path=None,
                        {'error': line, 'traceback': traceback.format_exc(),
                         'config': msgspec.to_builtins(point)})
     return line
-  return 'done'
+  return f'interrupted after {results["steps"]} steps' if results['interrupted'] else 'done'
 
 
 def _error(status: Optional[str]) -> str:
   """Why a point is not complete, from what its task returned (None: not run)."""
   if status is None:
-    return 'not run (interrupted)'
+    return NOT_RUN
   if status in ('done', 'skipped'):  # its results changed under it
     return 'its results.json is missing or incomplete'
   return status
@@ -161,15 +262,22 @@ def run_sweep(cfg: Config, out: Path, client, log: Callable = print, config_path
   (:class:`foam_md.app.runner.Interrupt`) stops waiting for the points left
   (complete ones stay for a rerun). Returns ``(results, history of the last
   point, timings)`` as :func:`foam_md.app.runner.run_sweep` does."""
-  import distributed
   from foam_md.app.runner import SWEEP_KEYS, summary_line
   t = time.perf_counter()
   parameter, values = cfg.sweep.parameter, cfg.sweep.values
+  stop = Path(out) / POINTS / STOP
+  stop.unlink(missing_ok=True)  # that of an earlier, interrupted run
   futures = {client.submit(run_point, cfg, i, out, config_path, compilation_cache,
                            key=f'foam-md-point-{i}-{time.time_ns()}', pure=False): i
              for i in range(len(values))}
   status, pending, bar = {}, set(futures), _progress(len(values))
-  while pending and not (interrupt is not None and interrupt.reason):
+  deadline = None
+  while pending and (deadline is None or time.monotonic() < deadline):
+    if deadline is None and interrupt is not None and interrupt.reason:
+      # the points stop at a chunk end and report what they did (module docstring)
+      stop.parent.mkdir(parents=True, exist_ok=True)
+      stop.write_text(interrupt.signal.name)
+      deadline = time.monotonic() + STOP_WAIT
     try:
       done, pending = distributed.wait(pending, timeout=1, return_when='FIRST_COMPLETED')
     except distributed.TimeoutError:
@@ -191,6 +299,7 @@ def run_sweep(cfg: Config, out: Path, client, log: Callable = print, config_path
         log(f'{parameter} = {values[index]:.6g}: FAILED: {status[index]}')
   bar.close()
   client.cancel(list(pending))
+  stop.unlink(missing_ok=True)
   points = {i: read_point(out, cfg, i) for i in range(len(values))}
   errors = {i: _error(status.get(i)) for i, p in points.items() if p is None}
   failed = [{'index': i, parameter: values[i], 'error': e} for i, e in errors.items()]

@@ -174,6 +174,9 @@ def take(size):
 if kind == 'gsd':
   import pickle, select, time
   import gsd.hoomd
+  # gsd creates its files with mode 0640: made here first, the file gets the
+  # umask's mode like every other output (gsd keeps an existing file's mode)
+  os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666))
   trajectory = gsd.hoomd.open(path, 'w', precision='double')
   flushed, pending = time.monotonic(), False
   def append(data):
