@@ -41,6 +41,10 @@ from foam_md.walls import Boundary, check_box
 # tolerances of foam_md.precision, and at most this many steps
 PRERELAX_FORCE_TOL = {np.dtype(np.float64): 1e-8, np.dtype(np.float32): 1e-4}
 PRERELAX_MAX_STEPS = 20_000
+# A batched sweep runs its points in parts of at most this many: one batch's
+# time grows faster than its size (1000 points 13.5 s, 4000 points 70 s), and
+# a signal is honoured between parts
+BATCH_POINTS = 256
 
 
 class Interrupt:
@@ -206,13 +210,20 @@ def _sweep_runs(cfg: Config, scene: Scene, base: Optional[Path], log: Callable,
   """``(scene, value, energy kwargs, result)`` for each point of the sweep, in
   order; a liquid-fraction sweep builds a scene per point. ``interrupt``
   stops the point in progress at a chunk end and skips the rest (a batch
-  runs to its end: it has no chunk ends to stop at)."""
+  stops between its parts of at most ``BATCH_POINTS``)."""
   parameter, values = cfg.sweep.parameter, cfg.sweep.values
   observers = [interrupt.observer()] if interrupt else []
   positions = start_positions(scene, cfg, log, interrupt)
   if cfg.sweep.batch:
-    results = scene.equilibrate_batch(positions, **_settings(cfg), r0=np.asarray(values, float))
-    yield from ((scene, v, {'r0': v}, r) for v, r in zip(values, results))
+    r0 = np.asarray(values, float)
+    size = -(-len(r0) // -(-len(r0) // BATCH_POINTS))  # parts of one size: one program
+    for start in range(0, len(r0), size):
+      if start > 0 and interrupt is not None and interrupt.reason:
+        return
+      part = r0[start:start + size]
+      padded = np.concatenate([part, np.repeat(part[-1:], size - len(part))])
+      results = scene.equilibrate_batch(positions, **_settings(cfg), r0=padded)
+      yield from ((scene, v, {'r0': v}, r) for v, r in zip(values[start:start + size], results))
     return
   for index, value in enumerate(values):
     if index > 0 and interrupt is not None and interrupt.reason:
