@@ -26,6 +26,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -67,7 +68,7 @@ def toml_value(value) -> str:
       return 'inf' if value > 0 else '-inf'
     return repr(value)
   if isinstance(value, str):
-    return json.dumps(value)  # a TOML basic string for the plain text used here
+    return json.dumps(value, ensure_ascii=False)  # a TOML basic string (\uXXXX escapes)
   if isinstance(value, (list, tuple)):
     return '[' + ', '.join(toml_value(v) for v in value) + ']'
   if isinstance(value, dict):
@@ -802,6 +803,196 @@ def test_sizes_beyond_memory_or_integer_range_are_one_line_errors(workdir, capsy
     except AssertionError as error:
       failures.append(f'{table}.{key} = {value}: {str(error).splitlines()[0]}')
   assert not failures, '\n'.join(failures)
+
+
+# -- the command line: arguments, --out states, what the file system refuses ---------------
+
+def run_argv(argv, capsys):
+  """``cli.main(argv)`` in this process: (exit status, stdout, stderr), never a traceback."""
+  capsys.readouterr()
+  try:
+    code = cli.main(argv)
+  except Exception as error:  # the contract: no traceback, ever
+    pytest.fail(f'foam-md {" ".join(map(str, argv))} raised {type(error).__name__}: {error}')
+  finally:
+    jax.config.update('jax_enable_x64', True)
+  captured = capsys.readouterr()
+  return code, captured.out, captured.err
+
+
+def one_error_line(err: str, names) -> str:
+  lines = err.splitlines()
+  assert 'Traceback' not in err and len(lines) == 1, err
+  assert lines[0].startswith(ERROR_PREFIX), lines[0]
+  assert any(str(name) in lines[0] for name in names), (lines[0], names)
+  return lines[0]
+
+
+def snapshot(path):
+  """Every file below ``path`` (or ``path`` itself) with its bytes: what must not change."""
+  path = Path(path)
+  if path.is_file():
+    return {path: path.read_bytes()}
+  return {f: f.read_bytes() for f in sorted(path.rglob('*')) if f.is_file()} if path.is_dir() else {}
+
+
+OUT_STATES = ('missing', 'nested missing', 'empty folder', 'folder with outputs',
+              'regular file', 'below a regular file')
+
+
+@settings(max_examples=8, **NO_SHRINK)
+@given(state=st.sampled_from(OUT_STATES), force=st.booleans())
+def test_every_out_state_runs_or_is_one_line_naming_the_path(state, force, workdir, capsys):
+  n = next(_serial)
+  config = workdir / f'out-states{n}.toml'
+  config.write_text(to_toml(base_pair()))
+  root = workdir / f'out-state{n}'
+  root.mkdir()
+  out = {'missing': root / 'run', 'nested missing': root / 'a' / 'b' / 'run',
+         'empty folder': root / 'run', 'folder with outputs': root / 'run',
+         'regular file': root / 'run', 'below a regular file': root / 'run' / 'inner'}[state]
+  if state == 'empty folder':
+    out.mkdir()
+  elif state == 'folder with outputs':
+    out.mkdir()
+    (out / 'results.json').write_text('{"keep": true}')
+    (out / 'history.csv').write_text('keep')
+  elif state in ('regular file', 'below a regular file'):
+    (root / 'run').write_text('keep')
+  before, listing = snapshot(root), sorted(root.rglob('*'))
+  code, _, err = run_argv(['run', str(config), '--out', str(out), '--quiet']
+                          + (['--force'] if force else []), capsys)
+  refused = state in ('regular file', 'below a regular file') or (
+      state == 'folder with outputs' and not force)
+  if refused:
+    assert code == 2, (state, force, code, err)
+    one_error_line(err, [root / 'run'])
+    assert snapshot(root) == before and sorted(root.rglob('*')) == listing  # nothing written
+  else:
+    assert code == 0, (state, force, code, err)
+    results = json.loads((out / 'results.json').read_text())
+    assert results['converged'] and results['valid']
+
+
+@settings(max_examples=15, **COMMON)
+@given(name=st.one_of(
+    st.text(st.characters(codec='utf-8', exclude_categories=('Cs',)), max_size=12).map(
+        lambda stem: stem + '.extxyz'),
+    st.integers(250, 400).map(lambda k: 'x' * k + '.gsd'),
+    st.sampled_from(['a\0b.extxyz', '../up.extxyz', 'sub/t.extxyz', '.extxyz', 't.xyz', ' .gsd'])))
+def test_trajectory_names_run_or_are_one_line_errors(name, workdir, capsys):
+  cfg = base_pair()
+  cfg['output']['trajectory'] = name
+  o = run_cli(to_toml(cfg), workdir, capsys)
+  if o.code == 2:
+    check_error(o, ['output.trajectory', str(o.outdir)])
+  else:
+    assert o.code == 0, o.err
+    assert (o.outdir / name).is_file() and len(os.fsencode(name)) <= 255
+
+
+@settings(max_examples=12, **COMMON)
+@given(argument=st.one_of(
+    st.tuples(st.just('--workers'), st.one_of(st.integers(-10**6, 0),
+                                              st.integers(len(os.sched_getaffinity(0)) + 1,
+                                                          10**6))),
+    st.tuples(st.just('--scheduler'), st.one_of(
+        st.text(st.characters(codec='ascii', exclude_characters='\0'), max_size=20).filter(
+            lambda a: '://' not in a),
+        st.sampled_from(['tcp://host', 'tcp://:', 'tcp://host:port', 'ftp://host:21', '://x:1'])))))
+def test_cluster_arguments_out_of_range_or_malformed_are_one_line_errors(argument, workdir,
+                                                                         capsys):
+  n = next(_serial)
+  cfg = base_pair()
+  cfg['sweep'] = {'r0': [0.9, 1.0]}
+  config = workdir / f'cluster{n}.toml'
+  config.write_text(to_toml(cfg))
+  out = workdir / f'cluster-run{n}'
+  flag, value = argument
+  code, _, err = run_argv(['run', str(config), '--out', str(out), flag, str(value)], capsys)
+  assert code == 2, (argument, err)
+  one_error_line(err, [flag])
+  assert not out.exists()
+
+
+# -- damaged run directories: plot, render and export ---------------------------------------
+
+@pytest.fixture(scope='module')
+def good_run(workdir):
+  cfg = base_pair()
+  cfg['output'] = {'trajectory': True}
+  cfg['structure']['separation'] = 1.9
+  config = workdir / 'good.toml'
+  config.write_text(to_toml(cfg))
+  out = workdir / 'good-run'
+  assert cli.main(['run', str(config), '--out', str(out), '--quiet']) == 0
+  return out
+
+
+RUN_FILES = ('results.json', 'history.csv', 'trajectory.extxyz')
+
+
+@st.composite
+def damage(draw):
+  """(file, how, argument) of one damage to a run directory."""
+  name = draw(st.sampled_from(RUN_FILES))
+  how = draw(st.sampled_from(['delete', 'truncate', 'number', 'bytes', 'empty']))
+  if how == 'truncate':
+    return name, how, draw(st.floats(0., 1.))
+  if how == 'number':
+    return name, how, (draw(st.integers(0, 10**6)),
+                       draw(st.sampled_from(['nan', 'inf', '-inf', '1e999', 'x', '-1', '0'])))
+  if how == 'bytes':
+    return name, how, draw(st.binary(min_size=1, max_size=64))
+  return name, how, None
+
+
+def damaged_copy(good, where, case):
+  import re
+  where.mkdir()
+  for f in good.iterdir():
+    if f.is_file():
+      (where / f.name).write_bytes(f.read_bytes())
+  name, how, arg = case
+  path = where / name
+  data = path.read_bytes()
+  if how == 'delete':
+    path.unlink()
+  elif how == 'empty':
+    path.write_bytes(b'')
+  elif how == 'truncate':
+    path.write_bytes(data[:int(arg * len(data))])
+  elif how == 'bytes':
+    path.write_bytes(arg)
+  else:  # one number of the file replaced
+    text = data.decode()
+    numbers = list(re.finditer(r'-?\d+\.?\d*(?:e[-+]?\d+)?', text))
+    match = numbers[arg[0] % len(numbers)]
+    path.write_text(text[:match.start()] + arg[1] + text[match.end():])
+
+
+@settings(max_examples=15, **NO_SHRINK)
+@given(case=damage(), command=st.sampled_from(['plot', 'render', 'export']))
+def test_damaged_run_directories_are_read_back_or_one_line_naming_the_file(case, command, good_run,
+                                                                           workdir, capsys):
+  n = next(_serial)
+  run = workdir / f'damaged{n}'
+  damaged_copy(good_run, run, case)
+  note(f'{case}')
+  out = {'plot': workdir / f'plots{n}', 'render': workdir / f'picture{n}.png',
+         'export': workdir / f'mesh{n}.ply'}[command]
+  argv = {'plot': ['plot', str(run), '--out', str(out)],
+          'render': ['render', str(run), '--out', str(out), '--backend', 'matplotlib',
+                     '--subdivisions', '1'],
+          'export': ['export', str(run), '--out', str(out), '--subdivisions', '1']}[command]
+  code, _, err = run_argv(argv, capsys)
+  if code == 2:
+    one_error_line(err, [run])
+    assert not out.exists() or (out.is_dir() and not any(out.iterdir())), \
+        f'{command} refused the run but wrote {out}'
+  else:
+    assert code == 0, (case, command, code, err)
+    assert out.exists()
 
 
 # -- the valid examples did run ------------------------------------------------------------

@@ -4,7 +4,11 @@ died, reported without losing the others."""
 import csv
 import json
 import os
+import signal
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 import cloudpickle
 import numpy as np
@@ -12,7 +16,7 @@ import pytest
 
 from foam_md.app import cli, config, tasks
 from foam_md.errors import FoamInputError
-from foam_md.app.runner import run_config
+from foam_md.app.runner import Interrupt, run_config
 
 # 24 Durian bubbles, three random packings: each point ~1 s of FIRE
 SWEEP = """
@@ -153,3 +157,64 @@ def test_a_seed_sweep_needs_a_random_packing_and_is_one_sweep():
     config.loads(SWEEP.replace('seed = [0, 1, 2]', 'seed = [0, -1]'))
   point = config.loads(SWEEP).point(2)
   assert point.structure.seed == 2 and point.sweep.seed == [2]
+
+
+class _AfterFirstPoint(Interrupt):
+  """A SIGINT as the sweep sees it, once a point's results.json is there."""
+
+  def __init__(self, out):
+    super().__init__()
+    self.out = out
+
+  @property
+  def reason(self):
+    if self.signal is None and any(tasks.point_dir(self.out, i).joinpath('results.json').is_file()
+                                   for i in range(6)):
+      self.signal = signal.SIGINT
+    return super().reason
+
+
+def test_an_interrupted_sweep_reports_each_point_as_its_results_say(tmp_path, client):
+  cfg, out = config.loads(SWEEP.replace('seed = [0, 1, 2]', 'seed = [0, 1, 2, 3, 4, 5]')), tmp_path / 's'
+  results = run_config(cfg, out, log=quiet, client=client, interrupt=_AfterFirstPoint(out))
+  assert results['interrupted'] and results['signal'] == 'SIGINT'
+  assert cli.exit_status(cfg, results) == 130
+  time.sleep(3)  # a point still running in a worker would write its results.json by now
+  failed = {p['index']: p['error'] for p in results['failed_points']}
+  for i in range(6):
+    complete = tasks.read_point(out, cfg, i) is not None
+    assert complete != (i in failed), (i, failed)
+    if i in failed:  # stopped at a chunk end, or never started
+      assert failed[i] == tasks.NOT_RUN or failed[i].startswith('interrupted after'), failed[i]
+  assert 0 < len(failed) < 6
+  assert not (out / tasks.POINTS / tasks.STOP).exists()
+  # the rerun runs the points left
+  again = run_config(cfg, out, overwrite=True, log=quiet, client=client)
+  assert again['failed_points'] == [] and sorted(again['skipped_points']) == sorted(
+      set(range(6)) - set(failed))
+
+
+def test_ctrl_c_in_a_workers_sweep_is_one_line_without_worker_tracebacks(tmp_path):
+  path = tmp_path / 'sweep.toml'
+  path.write_text(SWEEP.replace('seed = [0, 1, 2]', 'seed = [0, 1, 2, 3, 4, 5]'))
+  env = dict(os.environ, PYTHONUNBUFFERED='1')
+  child = subprocess.Popen([str(Path(sys.executable).with_name('foam-md')), 'run', str(path),
+                            '--out', str(tmp_path / 'run'), '--workers', '2'],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+                           start_new_session=True)
+  try:
+    line = child.stdout.readline()  # the first point's summary: the workers are running
+    assert line.startswith(b'seed = '), line
+    os.killpg(child.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
+    _, err = child.communicate(timeout=180)
+  finally:
+    if child.poll() is None:
+      child.kill()
+  assert child.returncode == 130, err
+  lines = err.decode().splitlines()
+  assert b'Traceback' not in err and len(lines) == 1, err.decode()
+  assert lines[0].startswith('foam-md: interrupted by SIGINT: stopped after')
+  results = json.loads((tmp_path / 'run' / 'results.json').read_text())
+  cfg = config.load(path)
+  for p in results['failed_points']:
+    assert tasks.read_point(tmp_path / 'run', cfg, p['index']) is None
