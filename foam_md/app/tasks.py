@@ -153,9 +153,12 @@ def connect(workers: Optional[int] = None, scheduler: Optional[str] = None):
     # the workers start with SIGINT ignored (inherited), restarted ones by the plugin
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-      # silence_logs: a point's failure is reported by the sweep, not by the nanny's warnings
+      # silence_logs: a point's failure is reported by the sweep, not by the nanny's
+      # warnings; no dashboard, and the scheduler's HTTP server on a free port (its
+      # default, 8787, may be another cluster's: a warning on stderr)
       cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                         dashboard_address=None, silence_logs=logging.ERROR)
+                                         dashboard_address=':0', scheduler_kwargs={'dashboard': False},
+                                         silence_logs=logging.ERROR)
     finally:
       signal.signal(signal.SIGINT, previous)
     with cluster, distributed.Client(cluster) as client:
