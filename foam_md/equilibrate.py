@@ -498,18 +498,22 @@ class Equilibrator:
       retries, started = 0, np.asarray(state.fresh)
       failed = np.asarray(new_state.fresh)  # starts that gave non-finite forces
       state = new_state.set(fresh=jnp.zeros(b, bool))
+      # the points' records from one host copy: an eager slice of each device
+      # array per point costs ~0.3 ms, most of a large batch's time
+      host = jax.tree_util.tree_map(np.asarray, state)
       k, maxf, meanf, hist = (np.asarray(x) for x in out[2:6])
       frames, codes = [np.asarray(x) for x in out[6]], np.asarray(out[7])
       for m in np.flatnonzero(k | started):
-        self._chunk_report(runs[m], member(state, m), None, int(k[m]),
+        self._chunk_report(runs[m], member(host, m), None, int(k[m]),
                            np.inf if failed[m] else maxf[m], float(meanf[m]), hist[m],
                            [f[m] for f in frames], 0, int(codes[m]))
         if started[m]:
           reference[m] = runs[m].max_force
         elif runs[m].reason is None and stop_fn is not None and real[m]:
-          runs[m].reason = stop_fn(member(state.position, m), **{key: v[m] for key, v in kw.items()})
+          runs[m].reason = stop_fn(host.position[m], **{key: v[m] for key, v in kw.items()})
     self._capacity = state.energy_state.capacity
-    return [Result(member(state.position, m), bool(r.max_force <= self.force_tol), r.steps,
+    positions = np.asarray(state.position)
+    return [Result(positions[m], bool(r.max_force <= self.force_tol), r.steps,
                    r.max_force, r.energy, _history(r.rows), None, int(reallocations[m]), r.reason)
             for m, r in enumerate(runs[:points])]
 

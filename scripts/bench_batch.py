@@ -30,7 +30,7 @@ def timed(scene, r0):
 
 def main(counts):
   scene = Scene([[-1., 0., 0.], [1., 0., 0.]], 1.0, externals=[HarmonicCage(r0=0.7)])
-  print(f'| points | one batch (s) | parts of <= {BATCH_POINTS} (s) | ratio | same positions |')
+  print(f'| points | one batch (s) | parts of <= {BATCH_POINTS} (s) | ratio | max position difference |')
   print('|---|---|---|---|---|')
   for n in counts:
     r0 = np.linspace(0.3, 0.9, n)
@@ -43,8 +43,9 @@ def main(counts):
       dt, results = timed(scene, np.concatenate([part, np.repeat(part[-1:], size - len(part))]))
       t += dt
       split += results[:len(part)]
-    same = all(np.array_equal(a.position, b.position) for a, b in zip(one, split))
-    print(f'| {n} | {whole:.2f} | {t:.2f} | {whole / t:.2f} | {same} |', flush=True)
+    # programs of two batch sizes: the same minimisation up to round-off
+    diff = max(float(np.max(np.abs(a.position - b.position))) for a, b in zip(one, split))
+    print(f'| {n} | {whole:.2f} | {t:.2f} | {whole / t:.2f} | {diff:.1e} |', flush=True)
 
 
 if __name__ == '__main__':
