@@ -42,8 +42,8 @@ from foam_md.walls import Boundary, check_box
 PRERELAX_FORCE_TOL = {np.dtype(np.float64): 1e-8, np.dtype(np.float32): 1e-4}
 PRERELAX_MAX_STEPS = 20_000
 # A batched sweep runs its points in parts of at most this many: one batch's
-# time grows faster than its size (1000 points 13.5 s, 4000 points 70 s), and
-# a signal is honoured between parts
+# time grows faster than its size (2000 points: 2.1 times the time of parts,
+# docs/benchmarks.md "Batched sweeps in parts"), and a signal is taken between parts
 BATCH_POINTS = 256
 
 
