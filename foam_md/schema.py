@@ -29,11 +29,10 @@ def _hints(cls) -> dict:
 
 
 def _non_finite(value, where):
-  """``(where, number)`` of the first NaN, infinity or denormal number in
-  ``value`` (nested lists), or None."""
+  """``(where, number)`` of the first NaN or infinity in ``value`` (nested
+  lists), or None."""
   if isinstance(value, float):
-    return None if math.isfinite(value) and not 0. < abs(value) < sys.float_info.min else (
-        where, value)
+    return None if math.isfinite(value) else (where, value)
   for n, x in enumerate(value if isinstance(value, (list, tuple)) else ()):
     found = _non_finite(x, f'{where}[{n}]')
     if found:
@@ -41,12 +40,15 @@ def _non_finite(value, where):
   return None
 
 
-def non_finite_message(where: str, value: float) -> str:
-  """The one line on a number :func:`_non_finite` found."""
-  if math.isfinite(value):  # a denormal: arithmetic on it loses its digits or overflows
-    return (f'{where}: expected 0 or a number of magnitude at least {sys.float_info.min:.3g}, '
-            f'got {value!r} (a denormal number)')
-  return f'{where}: expected a finite number, got {value!r}'
+def _flushed(value):
+  """``value`` (a number, nested lists) with denormal numbers (below
+  ``sys.float_info.min`` in magnitude) as 0: XLA's arithmetic flushes them
+  to zero anyway, and NumPy's warns on them (a norm of one underflows)."""
+  if isinstance(value, float):
+    return 0. if 0. < abs(value) < sys.float_info.min else value
+  if isinstance(value, (list, tuple)):
+    return type(value)(_flushed(v) for v in value)
+  return value
 
 
 def _builtin(value):
@@ -69,18 +71,22 @@ class Params(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
   in Python, each field gets the checks msgspec applies when decoding
   (types, ranges, also of list items; a struct passes as it is, it checked
   itself) and is stored as msgspec converts it (``dt = 1`` becomes 1.0);
-  every number must be finite."""
+  every number must be finite, and a denormal one is taken as 0."""
 
   def __post_init__(self):
     for name, hint in _hints(type(self)).items():
       value, where = _builtin(getattr(self, name)), f'{self.where}.{name}'.lstrip('.')
+      flushed = _flushed(value)
       try:
-        msgspec.structs.force_setattr(self, name, msgspec.convert(value, hint))
+        msgspec.structs.force_setattr(self, name, msgspec.convert(flushed, hint))
       except msgspec.ValidationError as error:
-        raise FoamInputError(message(error, hint, value, where)) from None
+        text = message(error, hint, value, where)
+        if flushed != value:
+          text += f' (a denormal number, below {sys.float_info.min:.3g} in magnitude, is 0)'
+        raise FoamInputError(text) from None
       bad = _non_finite(getattr(self, name), where)
       if bad:
-        raise FoamInputError(non_finite_message(*bad))
+        raise FoamInputError(f'{bad[0]}: expected a finite number, got {bad[1]!r}')
 
   @property
   def where(self) -> str:

@@ -169,18 +169,21 @@ def test_a_pressure_that_would_thin_the_box_ends_at_the_last_valid_state():
 
 # -- 5. denormal numbers ----------------------------------------------------------------
 
-@pytest.mark.parametrize('text, key', [
+@pytest.mark.parametrize('text, message', [
     ('[model]\nname = "durian"\n[structure]\nkind = "fcc_cluster"\nshells = 1\nspacing = 1e-320\n',
-     'structure.spacing'),
+     r'structure.spacing: must be > 0, got 1e-320 \(a denormal number, below 2.23e-308 in '
+     r'magnitude, is 0\)'),
     (PAIR + '[[external]]\nkind = "wall"\nnormal = [1e-320, 0.0, 0.0]\noffset = -3.0\n',
-     r'external\[1\].normal\[0\]'),
+     r'external\[1\].normal: must not be the zero vector'),
 ])
-def test_denormal_numbers_are_refused_naming_the_key_without_warnings(text, key):
+def test_denormal_numbers_are_zero_and_errors_name_the_key_without_warnings(text, message):
   with warnings.catch_warnings():
     warnings.simplefilter('error')  # no NumPy warning either
-    with pytest.raises(FoamInputError, match=f'^{key}: expected 0 or a number of magnitude at '
-                                             r'least 2.23e-308, got 1e-320 \(a denormal'):
+    with pytest.raises(FoamInputError, match=f'^{message}$'):
       config.loads(text)
+    # where 0 is fine, a denormal is 0 (as in XLA's arithmetic)
+    cfg = config.loads(PAIR.replace('[1.0, 0.0, 0.0]]', '[1.0, 1e-320, -5e-324]]'))
+  assert cfg.structure.positions[1] == (1.0, 0.0, 0.0)
 
 
 # -- 6, 9. read-back commands name the file ---------------------------------------------
