@@ -22,7 +22,9 @@ in the scale, with each step a relaxation the scene has compiled once.
 The pressure falls as the box grows (a bracket is found by doubling steps
 in ``log s``); where compressing leaves the model's range (Morse-Witten past
 its limit) before the target is reached, the state returned is the most
-compressed valid one with ``valid = False`` and the reason.
+compressed valid one with ``valid = False`` and the reason; so does a
+target that would need a box thinner than twice the interaction range (its
+minimum image would miss contacts): such a box is not relaxed at all.
 """
 import dataclasses
 from dataclasses import dataclass
@@ -31,6 +33,7 @@ from typing import Callable, Optional
 import numpy as np
 from scipy.optimize import brentq
 
+from foam_md.cell import Cell
 from foam_md.deform import Deformable, State
 from foam_md.errors import FoamInputError
 
@@ -41,7 +44,8 @@ PRESSURE_TOL = 1e-8
 FIRST_STEP = 0.01
 RANGE_RESOLUTION = 1e-7
 MAX_RELAXATIONS = 200
-AXIS = 'equilibrate.pressure_axis'  # how errors name the axis
+WHERE = 'equilibrate.pressure'  # how errors name a pressure run
+AXIS = 'equilibrate.pressure_axis'  # and its axis
 
 
 @dataclass(frozen=True)
@@ -93,27 +97,29 @@ def _gradient(s, axis):
 def check_target(scene, pressure: Optional[float] = None, axis: Optional[int] = None,
                  force: Optional[float] = None) -> float:
   """The target of :func:`relax_at_pressure` (the pressure, or with ``axis``
-  the axial stress ``force`` makes), every refusal of its arguments made:
-  a box that is not periodic, an axis the box has no length along, a target
-  that is not > 0."""
+  the axial stress ``force`` makes), every refusal of its arguments made
+  before anything runs: a box that is not periodic, an axis the box has no
+  length along, a target that is not > 0, fields or walls that do not
+  follow the scaling (named ``equilibrate.pressure``)."""
   if axis is not None and axis not in (0, 1, 2):
     raise FoamInputError(f'{AXIS}: expected 0, 1 or 2, got {axis!r}')
   if not scene.space.periodic:
-    raise FoamInputError('equilibrate.pressure: a pressure needs a periodic box (free space has '
-                         'no volume)')
+    raise FoamInputError(f'{WHERE}: a pressure needs a periodic box (free space has no volume)')
   if force is not None:
     if axis is None or pressure is not None:
-      raise FoamInputError('equilibrate.pressure: give a pressure, or an axis and a force')
+      raise FoamInputError(f'{WHERE}: give a pressure, or an axis and a force')
     # dE/dL = -stress_aa V / L, and axial scaling keeps V / L
     pressure = force * scene.space.cell.axial_length(axis, AXIS) / scene.space.volume
     where = 'axial force'
   else:
-    where = 'equilibrate.pressure'
+    where = WHERE
   if pressure is None or not np.isfinite(pressure) or not pressure > 0:
     raise FoamInputError(f'{where}: must be > 0, got {pressure!r} (foams only push: a foam at '
                          'zero pressure has unjammed, and any larger box would do)')
   if axis is not None:
     scene.space.cell.axial_length(axis, AXIS)
+  # a growing box: the check needs no new reference
+  Deformable(scene, axis=axis, where=WHERE).check(_gradient(np.exp(FIRST_STEP), axis))
   return pressure
 
 
@@ -147,7 +153,8 @@ def relax_at_pressure(scene, positions=None, pressure: Optional[float] = None,
     a :class:`PressureState`.
   """
   pressure = check_target(scene, pressure, axis, force)
-  search = PressureSearch(Deformable(scene, positions, axis=axis, **equilibrate), pressure,
+  search = PressureSearch(Deformable(scene, positions, axis=axis, where=WHERE, **equilibrate),
+                          pressure,
                           axis, pressure_tol, max_relaxations, stop)
   try:
     return search.run()
@@ -160,9 +167,10 @@ class PressureSearch:
   """The search of :func:`relax_at_pressure` in ``u = log s``, in three
   phases: into the model's range (:meth:`enter_range`), a bracket of the
   target (:meth:`bracket`), Brent's method in it (:meth:`refine`). Its
-  :attr:`records` map each ``u`` relaxed to ``(state, ok, value)``, the
-  last recorded last; ``ok``: valid and not stopped; ``value``: the
-  pressure (or axial stress) reached."""
+  :attr:`records` map each ``u`` relaxed to ``(state, ok, value, why)``,
+  the last recorded last; ``ok``: valid and not stopped; ``value``: the
+  pressure (or axial stress) reached; ``why``: why not ok. A scale whose
+  box is too thin for the interaction range is recorded without a state."""
 
   def __init__(self, body: Deformable, target: float, axis: Optional[int], tol: float,
                max_relaxations: int, stop: Optional[Callable[[], Optional[str]]]):
@@ -175,22 +183,31 @@ class PressureSearch:
 
   def record(self, u: float):
     """Relax at the scale ``exp(u)`` from the last good state; its record."""
-    if self.relaxations >= self.max_relaxations:
-      raise FoamInputError(f'equilibrate.pressure: no pressure {self.target:g} within '
-                           f'{self.max_relaxations} relaxations of the box')
-    self.relaxations += 1
-    last = self.body.reference
-    state = self.body.relax(_gradient(np.exp(u), self.axis))
-    ok = state.analysis.valid and state.result.stop_reason is None
-    if not ok:
-      self.body.reference = last  # the next relaxation starts from the last good state
-    value = state.pressure if self.axis is None else float(state.stress[self.axis, self.axis])
     self.records.pop(u, None)  # the last recorded last
-    self.records[u] = state, ok, value
+    self.records[u] = self._relax(_gradient(np.exp(u), self.axis))
     reason = self.stop() if self.stop is not None else None
     if reason is not None:
       raise Stopped(reason)
     return self.records[u]
+
+  def _relax(self, F):
+    """``(state, ok, value, why)`` at the deformation ``F``."""
+    base = self.body.base
+    thin = Cell(base.space.box @ F.T).too_thin(base.cutoff)
+    if thin:
+      return None, False, np.nan, f'the box would be too thin: {thin}'
+    if self.relaxations >= self.max_relaxations:
+      raise FoamInputError(f'{WHERE}: no pressure {self.target:g} within '
+                           f'{self.max_relaxations} relaxations of the box')
+    self.relaxations += 1
+    last = self.body.reference
+    state = self.body.relax(F)
+    ok = state.analysis.valid and state.result.stop_reason is None
+    if not ok:
+      self.body.reference = last  # the next relaxation starts from the last good state
+    value = state.pressure if self.axis is None else float(state.stress[self.axis, self.axis])
+    return state, ok, value, None if ok else (state.analysis.validity_reason
+                                              or state.result.stop_reason)
 
   def best(self) -> float:
     """The ``u`` of the valid record nearest the target (else the last)."""
@@ -199,9 +216,9 @@ class PressureSearch:
                key=lambda k: abs(r[k][2] - self.target))
 
   def outcome(self, u: float, reason: Optional[str] = None) -> PressureState:
-    state, ok, value = self.records[u]
+    state, ok, value, why = self.records[u]
     if not ok:
-      reason = state.analysis.validity_reason or state.result.stop_reason
+      reason = why
     converged = reason is None and state.result.converged and self.done(value)
     return PressureState(state, self.target, value, self.axis, float(np.exp(u)),
                          bool(converged), reason is None, reason, self.relaxations)
@@ -222,11 +239,11 @@ class PressureSearch:
     """``(u, step, value)`` of the first valid state: a start outside the
     model's range grows the box until it is inside."""
     u, step = 0., FIRST_STEP
-    _, ok, value = self.record(u)
+    _, ok, value, _ = self.record(u)
     while not ok:
       u += step
       step *= 2
-      _, ok, value = self.record(u)
+      _, ok, value, _ = self.record(u)
     return u, step, value
 
   def bracket(self, u: float, step: float, value: float):
@@ -238,7 +255,7 @@ class PressureSearch:
       while value > self.target:
         u += step
         step *= 2
-        _, ok, value = self.record(u)
+        _, ok, value, _ = self.record(u)
         if not ok:
           return self.outcome(u)
         if value > self.target:
@@ -251,14 +268,14 @@ class PressureSearch:
         step *= 2
       else:
         u = 0.5 * (hi + bad)
-      state, ok, value = self.record(u)
+      state, ok, value, why = self.record(u)
       if not ok:
         bad = u
         if hi - bad < RANGE_RESOLUTION:
-          return self.outcome(hi, f"the target pressure {self.target:.6g} is beyond the model's "
-                                  f'range: the highest pressure of a valid state is '
-                                  f'{self.records[hi][2]:.6g} (more compressed: '
-                                  f'{state.analysis.validity_reason or state.result.stop_reason})')
+          limit = "the model's range" if state is not None else 'what the periodic box allows'
+          return self.outcome(hi, f'the target pressure {self.target:.6g} is beyond {limit}: '
+                                  f'the highest pressure of a valid state is '
+                                  f'{self.records[hi][2]:.6g} (more compressed: {why})')
       elif value >= self.target:
         return u, hi
       else:
@@ -271,7 +288,7 @@ class PressureSearch:
     def residual(u):
       # the bracket's ends are taken as recorded: relaxed again (from another
       # start) a foam may land in another metastable state, of the other sign
-      _, ok, value = self.records[u] if u in (lo, hi) else self.record(u)
+      _, ok, value, _ = self.records[u] if u in (lo, hi) else self.record(u)
       if not ok or self.done(value):
         raise _Found
       return value - self.target

@@ -139,9 +139,10 @@ class Scene:
     self.skin = skin
     self.uses_neighbor_list = neighbors.wanted(self.n, neighbor_list)
     self.cutoff = self.model.interaction_range(radii)
+    # a cylinder's own rule first: it names the tube and what it needs
+    check_box(self.walls, self.space.box, self.cutoff)
     if self.space.periodic:
       self.space.cell.check_width(self.cutoff)
-    check_box(self.walls, self.space.box, self.cutoff)
     policy = (NeighborPolicy.for_space(self.space, self.cutoff, skin)
               if self.uses_neighbor_list else None)
     self.parts = self.model.build(self.space, radii, self.walls, policy, self.free)
@@ -216,6 +217,12 @@ class Scene:
     minimiser cannot help once the contact equations lost their solution)."""
     valid, reason, _ = self.evaluate(R, neighbor, **energy_kwargs).report.validity(self.radii)
     return None if valid else f'left the {self.model.where} range: {reason}'
+
+  def outside_range(self, R, **energy_kwargs):
+    """None, or why positions ``R`` ``[n, 3]`` lie outside the model's range
+    of validity (a start there would be integrated with forces the model
+    does not define); always None for a model without such a range."""
+    return self._left_range(R, None, energy_kwargs) if self.parts.range_limited else None
 
   def _analysis_list(self, neighbor):
     # the minimiser's own list, when it leaves pairs out, is no use to the analysis

@@ -14,6 +14,7 @@ the Python API object and what ``results.json`` records (``to_dict``).
 import functools
 import math
 import re
+import sys
 import typing
 
 import msgspec
@@ -39,6 +40,17 @@ def _non_finite(value, where):
   return None
 
 
+def _flushed(value):
+  """``value`` (a number, nested lists) with denormal numbers (below
+  ``sys.float_info.min`` in magnitude) as 0: XLA's arithmetic flushes them
+  to zero anyway, and NumPy's warns on them (a norm of one underflows)."""
+  if isinstance(value, float):
+    return 0. if 0. < abs(value) < sys.float_info.min else value
+  if isinstance(value, (list, tuple)):
+    return type(value)(_flushed(v) for v in value)
+  return value
+
+
 def _builtin(value):
   """NumPy numbers and arrays as Python ones (msgspec takes only those)."""
   if isinstance(value, (np.ndarray, np.generic)):
@@ -59,15 +71,19 @@ class Params(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
   in Python, each field gets the checks msgspec applies when decoding
   (types, ranges, also of list items; a struct passes as it is, it checked
   itself) and is stored as msgspec converts it (``dt = 1`` becomes 1.0);
-  every number must be finite."""
+  every number must be finite, and a denormal one is taken as 0."""
 
   def __post_init__(self):
     for name, hint in _hints(type(self)).items():
       value, where = _builtin(getattr(self, name)), f'{self.where}.{name}'.lstrip('.')
+      flushed = _flushed(value)
       try:
-        msgspec.structs.force_setattr(self, name, msgspec.convert(value, hint))
+        msgspec.structs.force_setattr(self, name, msgspec.convert(flushed, hint))
       except msgspec.ValidationError as error:
-        raise FoamInputError(message(error, hint, value, where)) from None
+        text = message(error, hint, value, where)
+        if flushed != value:
+          text += f' (a denormal number, below {sys.float_info.min:.3g} in magnitude, is 0)'
+        raise FoamInputError(text) from None
       bad = _non_finite(getattr(self, name), where)
       if bad:
         raise FoamInputError(f'{bad[0]}: expected a finite number, got {bad[1]!r}')

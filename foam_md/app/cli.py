@@ -7,7 +7,7 @@ input print one line (``foam-md: error: ...``) without a traceback, and
 nothing is written; 130 (SIGINT) or 143 (SIGTERM), 128 + the signal's number
 as a shell reports it, for a run stopped by a signal, which still writes
 ``results.json`` (``interrupted``: true) and ``history.csv`` for what it
-did (:class:`foam_md.app.runner.Interrupt`); a second signal, or one before the
+did (:class:`foam_md.app.process.Interrupt`); a second signal, or one before the
 run starts, ends it with one line and writes nothing more. ``run`` switches
 the whole process to float64 (unless the config asks for float32) and on to
 a persistent compilation cache (:mod:`foam_md.app.process`). Heavy modules are
@@ -60,6 +60,24 @@ def exit_status(cfg, results: dict) -> int:
   return 0 if done and results['valid'] else 1
 
 
+def _os_refusals(command):
+  """A read-back command (render, export, plot) whose reading or writing the
+  operating system refuses (an output below a regular file, an unwritable
+  folder, an unreadable file) ends with one line naming the path."""
+  @functools.wraps(command)
+  def wrapped(args):
+    try:
+      return command(args)
+    except OSError as error:
+      where = error.filename if error.filename is not None else args.out
+      why = error.strerror or str(error)
+      if isinstance(error, FileExistsError) and not Path(where).is_dir():
+        why = 'is a file, not a folder'  # met where a folder of the output's path should be
+      raise FoamInputError(f'{where}: {why}') from None
+  return wrapped
+
+
+@_os_refusals
 def _render(args):
   from foam_md.viz import render
   path = render.render_path(args.source, args.out, backend=args.backend,
@@ -69,14 +87,18 @@ def _render(args):
   return 0
 
 
+@_os_refusals
 def _export(args):
   from foam_md.viz import render, shapes
-  path = shapes.export_scene(render.load_scene(args.source), args.out, overwrite=args.force,
-                             subdivisions=args.subdivisions, capped=not args.uncapped)
+  scene = render.load_scene(args.source)
+  with render.naming(scene, args.out):
+    path = shapes.export_scene(scene, args.out, overwrite=args.force,
+                               subdivisions=args.subdivisions, capped=not args.uncapped)
   print(f'wrote {path}')
   return 0
 
 
+@_os_refusals
 def _plot(args):
   from foam_md.viz import plots
   paths = plots.plot_run(args.run_dir, args.out, overwrite=args.force)

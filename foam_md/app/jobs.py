@@ -61,7 +61,7 @@ import numpy as np
 
 from foam_md import barostat, bubbles, deform, mechanics, precision
 from foam_md.app.config import Config, File, Random, Sweep
-from foam_md.app.limits import check_size
+from foam_md.app.limits import check_lengths, check_size
 from foam_md.cell import Cell
 from foam_md.equilibrate import History, Result
 from foam_md.errors import FoamInputError
@@ -69,6 +69,7 @@ from foam_md.io import tables
 from foam_md.models import Durian
 from foam_md.observers import Observer
 from foam_md.scene import Scene
+from foam_md.walls import Boundary, check_box
 
 # A pre-relaxation only has to bring a random start within the Morse-Witten
 # range, not to converge: 100 (float64) and 10 (float32) times the force
@@ -76,6 +77,10 @@ from foam_md.scene import Scene
 PRERELAX_FORCE_TOL = {np.dtype(np.float64): 100 * precision.force_tol(np.float64),
                       np.dtype(np.float32): 10 * precision.force_tol(np.float32)}
 PRERELAX_MAX_STEPS = 20_000
+# A batched sweep runs its points in parts of at most this many: one batch's
+# time grows faster than its size (2000 points: 2.1 times the time of parts,
+# docs/benchmarks.md "Batched sweeps in parts"), and a signal is taken between parts
+BATCH_POINTS = 256
 # the keys of results.json that the driver adds for the run as a whole (not a state's)
 RUN_KEYS = ('sweep', 'config', 'config_path', 'timings', 'interrupted', 'signal', 'method')
 
@@ -91,9 +96,14 @@ def build_scene(cfg: Config, liquid_fraction: Optional[float] = None,
                'structure.path')
   if cfg.deform.gradient is not None:
     atoms = deform.deformed(atoms, cfg.deform.gradient)
-    if atoms.pbc.any():  # the scene checks it too, but names no key
-      Cell(atoms.cell[:], 'deform.gradient').check_width(
-          cfg.model.interaction_range(atoms.arrays['radius']), 'deform.gradient')
+    cell = atoms.cell[:] if atoms.pbc.any() else None
+    check_lengths(atoms.positions, cell, 'deform.gradient')
+    if cell is not None:  # the scene checks the box too, but names no key
+      cutoff = cfg.model.interaction_range(atoms.arrays['radius'])
+      # a cylinder's own rule first, as in the scene
+      check_box([e for e in cfg.external if isinstance(e, Boundary)], cell, cutoff,
+                cause='deform.gradient')
+      Cell(cell, 'deform.gradient').check_width(cutoff, 'deform.gradient')
   eq = cfg.equilibrate
   fixed = {} if cfg.structure.fixed is None else {'fixed': cfg.structure.fixed}
   return Scene.from_atoms(atoms, model=cfg.model, externals=cfg.external,
@@ -104,21 +114,38 @@ def start_positions(scene: Scene, cfg: Config, log: Callable = print,
                     observers=()) -> np.ndarray:
   """Where a run of ``scene`` starts: its positions, relaxed first with Durian
   springs where the model has a range of validity and the start may lie far
-  outside it (random packings overlap deeply; the Morse-Witten contact
-  equations have no solution there). ``prerelax = "auto"`` does it for
-  random packings. ``scene`` is not changed; ``observers`` (an
-  interrupt's) see the pre-relaxation too."""
+  outside it (random packings overlap deeply, a structure may be built
+  crushed; the Morse-Witten contact equations have no solution there).
+  ``prerelax = "auto"`` does it for random packings and for a start outside
+  the range (:func:`check_start` refuses such a start with ``prerelax =
+  false``). ``scene`` is not changed; ``observers`` (an interrupt's) see
+  the pre-relaxation too."""
   wanted = cfg.equilibrate.prerelax
-  if wanted == 'auto':
-    wanted = isinstance(cfg.structure, Random)
   if not wanted or not scene.parts.range_limited:
     return scene.positions
+  if wanted == 'auto' and not isinstance(cfg.structure, Random):
+    outside = scene.outside_range(scene.positions)
+    if outside is None:
+      return scene.positions
+    log(f'the start is outside the model\'s range ({outside}): pre-relaxing it')
   durian = scene.replace(model=Durian())
   result = durian.equilibrate(
       force_tol=PRERELAX_FORCE_TOL[np.dtype(precision.default_dtype())],
       max_steps=min(cfg.equilibrate.max_steps, PRERELAX_MAX_STEPS), observers=observers)
   log(f'pre-relaxed with Durian springs: {result.steps} steps, max force {result.max_force:.2e}')
   return np.asarray(result.position)
+
+
+def check_start(scene: Scene, cfg: Config) -> None:
+  """Refuse a start outside the model's range of validity that the config
+  does not let :func:`start_positions` pre-relax (``prerelax = false``):
+  the model defines no forces there to integrate."""
+  if cfg.equilibrate.prerelax is False:
+    outside = scene.outside_range(scene.positions)
+    if outside is not None:
+      raise FoamInputError(f'equilibrate.prerelax: false, but the start is outside the '
+                           f'{scene.model.where} range ({outside}); set prerelax = "auto" or '
+                           'true to relax it with Durian springs first')
 
 
 def minimiser_keys(result: Result) -> dict:
@@ -202,13 +229,16 @@ class Point:
 class Run:
   """What the driver hands a job: the run directory ``out``, the trajectory
   ``writer`` (None: none), ``observers`` of every relaxation (an
-  interrupt's), ``stopped`` (the stop reason asked for, or None), ``log``."""
+  interrupt's), ``stopped`` (the stop reason asked for, or None), ``log``,
+  ``record_every`` (frames), ``signal`` (the signal that stopped it, once
+  ``stopped`` said so)."""
   out: Path
   writer: object
   observers: list
   stopped: Callable[[], Optional[str]]
   log: Callable
   record_every: Optional[int] = None
+  signal: Callable[[], object] = lambda: None
 
   def frames(self, template) -> list:
     """:attr:`observers` and one that streams a run's recorded frames to the
@@ -255,9 +285,12 @@ class Job:
   # shared steps
 
   def _scene(self, cfg: Config) -> Scene:
+    """The scene of ``cfg`` (the config's, or a point's), with the refusals
+    of its start and of its moduli, before anything runs."""
     scene = build_scene(cfg, base=self.base)
+    check_start(scene, self.cfg)
     if self.cfg.analysis.moduli:
-      mechanics.check_scene(scene)  # the scene's own refusals, before anything runs
+      mechanics.check_scene(scene, 'analysis.moduli')
     return scene
 
   def _start(self, scene: Scene, run: Run) -> np.ndarray:
@@ -341,8 +374,10 @@ class SerialSweep(_Points):
 
 
 class Batch(SerialSweep):
-  """All ``r0`` points at once, one vmapped chunk (all pairs only; it runs
-  to its end: it has no chunk ends to stop at)."""
+  """The ``r0`` points vmapped, in parts of at most :data:`BATCH_POINTS`
+  (all pairs only); the parts have one size (the last padded with its last
+  value: one compiled program), and a stop is taken between them (a part
+  has no chunk ends to stop at)."""
 
   @classmethod
   def wanted(cls, cfg, dask):
@@ -356,10 +391,16 @@ class Batch(SerialSweep):
 
   def states(self, run):
     scene, values = self.scenes[0], self.cfg.sweep.values
-    results = scene.equilibrate_batch(self._start(scene, run), self.cfg.equilibrate,
-                                      r0=np.asarray(values, float))
-    for value, result in zip(values, results):
-      yield Point(scene, result, {'r0': value}, energy_kwargs={'r0': value})
+    positions, r0 = self._start(scene, run), np.asarray(values, float)
+    size = -(-len(r0) // -(-len(r0) // BATCH_POINTS))  # the fewest parts, of one size
+    for start in range(0, len(r0), size):
+      if start > 0 and run.stopped():
+        return
+      part = r0[start:start + size]
+      padded = np.concatenate([part, np.repeat(part[-1:], size - len(part))])
+      results = scene.equilibrate_batch(positions, self.cfg.equilibrate, r0=padded)
+      for value, result in zip(values[start:start + size], results):
+        yield Point(scene, result, {'r0': value}, energy_kwargs={'r0': value})
 
 
 class Pressure(Job):
@@ -413,7 +454,9 @@ class StrainPath(_Points):
     self.path = d.path()
     self.body = deform.Deformable(scene, gradients=self.path, settings=self.cfg.equilibrate)
     for amplitude, F in zip(d.amplitudes, self.path):
-      self.body.check(F, f'deform.amplitudes: at {amplitude:g}')
+      where = f'deform.amplitudes: at {amplitude:g}'
+      check_lengths(scene.positions @ F.T, scene.space.box @ F.T, where)
+      self.body.check(F, where)
 
   def states(self, run):
     d, body = self.cfg.deform, self.body

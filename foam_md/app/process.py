@@ -1,8 +1,15 @@
-"""Process-wide JAX switches of a run: float64 and the persistent compilation
+"""Process-wide settings of a run: JAX's float64 and persistent compilation
 cache, set by ``foam-md run`` (:mod:`foam_md.app.cli`) and by each Dask
-worker's task (:mod:`foam_md.app.tasks`) before any JAX array exists."""
+worker's task (:mod:`foam_md.app.tasks`) before any JAX array exists, and
+the signals that stop a run (:class:`Interrupt`; the driver's, and a Dask
+point's subclass of it)."""
 import os
+import signal
+import threading
 from pathlib import Path
+from typing import Optional
+
+from foam_md.observers import Observer
 
 
 def use_float64(enable: bool) -> None:
@@ -34,3 +41,41 @@ def enable_compilation_cache() -> None:
   import jax
   jax.config.update('jax_compilation_cache_dir', where)
   jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.2)
+
+
+class Interrupt:
+  """SIGINT and SIGTERM as a request to stop a run (a context manager that
+  installs the handlers in the main thread and restores the old ones).
+
+  The handler only records the signal, so no minimiser step, trajectory frame
+  or output file is cut in two; :meth:`observer` stops the run at the next
+  chunk end. A second signal raises ``KeyboardInterrupt``.
+  """
+  SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+  def __init__(self):
+    self.signal, self._previous = None, {}
+
+  def __enter__(self):
+    if threading.current_thread() is threading.main_thread():
+      self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+    return self
+
+  def __exit__(self, *exc):
+    for s, handler in self._previous.items():
+      signal.signal(s, handler)
+    return False
+
+  def _handle(self, signum, frame):
+    if self.signal is not None:
+      raise KeyboardInterrupt
+    self.signal = signal.Signals(signum)
+
+  @property
+  def reason(self) -> Optional[str]:
+    """The stop reason once a signal arrived (``"interrupted by SIGINT"``), else None."""
+    return None if self.signal is None else f'interrupted by {self.signal.name}'
+
+  def observer(self) -> Observer:
+    """An observer returning :attr:`reason`: the run stops at the next chunk end."""
+    return Observer(lambda report: self.reason)

@@ -10,7 +10,7 @@ assembles the run-level keys and its tables; the driver writes
 ``history.csv`` and ``results.json`` (with the config, the interruption and
 the timings of each phase: structure, compile and run, moduli, output).
 
-A SIGINT or SIGTERM during a run (:class:`Interrupt`) stops it at the end of
+A SIGINT or SIGTERM during a run (:class:`foam_md.app.process.Interrupt`) stops it at the end of
 the chunk in progress (or of the compile in progress: the first chunk end or
 step 0 after it), like any observer's stop: the state reached is analysed and
 ``results.json`` (``interrupted``: true, ``signal``, ``stop_reason``
@@ -18,8 +18,6 @@ step 0 after it), like any observer's stop: the state reached is analysed and
 second signal aborts at once (``KeyboardInterrupt``), writing nothing more.
 """
 import contextlib
-import signal
-import threading
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -30,51 +28,13 @@ from foam_md import columnar, mechanics, order
 from foam_md.app import tasks
 from foam_md.app.config import Config
 from foam_md.app.jobs import Batch, Point, Pressure, Run, SerialSweep, Single, StrainPath
+from foam_md.app.process import Interrupt
 from foam_md.errors import FoamInputError
 from foam_md.io import trajectory as trajectories
 from foam_md.io import tables
-from foam_md.observers import Observer
 
 # the modes, the first that wants a config runs it (a [flow] job goes first)
 JOBS = (StrainPath, Pressure, tasks.DaskSweep, Batch, SerialSweep, Single)
-
-
-class Interrupt:
-  """SIGINT and SIGTERM as a request to stop a run (a context manager that
-  installs the handlers in the main thread and restores the old ones).
-
-  The handler only records the signal, so no minimiser step, trajectory frame
-  or output file is cut in two; :meth:`observer` stops the run at the next
-  chunk end. A second signal raises ``KeyboardInterrupt``.
-  """
-  SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-  def __init__(self):
-    self.signal, self._previous = None, {}
-
-  def __enter__(self):
-    if threading.current_thread() is threading.main_thread():
-      self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
-    return self
-
-  def __exit__(self, *exc):
-    for s, handler in self._previous.items():
-      signal.signal(s, handler)
-    return False
-
-  def _handle(self, signum, frame):
-    if self.signal is not None:
-      raise KeyboardInterrupt
-    self.signal = signal.Signals(signum)
-
-  @property
-  def reason(self) -> Optional[str]:
-    """The stop reason once a signal arrived (``"interrupted by SIGINT"``), else None."""
-    return None if self.signal is None else f'interrupted by {self.signal.name}'
-
-  def observer(self) -> Observer:
-    """An observer returning :attr:`reason`: the run stops at the next chunk end."""
-    return Observer(lambda report: self.reason)
 
 
 # -- the per-state computes: compute(point, row) adds its keys to the row ------
@@ -110,7 +70,7 @@ class Moduli:
     self.interrupt, self.timings, self.log = interrupt, timings, log
 
   def __call__(self, point: Point, row: dict) -> None:
-    if self.interrupt.signal is not None:
+    if self.interrupt.reason is not None:
       return
     t = time.perf_counter()
     scene = point.scene
@@ -148,7 +108,8 @@ def select(cfg: Config, base: Optional[Path] = None, log: Callable = print, dask
 
 def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = print,
                config_path=None, client=None, compilation_cache: bool = False,
-               connect: Optional[Callable] = None) -> dict:
+               connect: Optional[Callable] = None,
+               interrupt: Optional[Interrupt] = None) -> dict:
   """Run a config, writing into ``out_dir``; returns the results.
 
   Args:
@@ -163,6 +124,8 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
       (:func:`foam_md.app.tasks.connect`), entered once the config is checked.
     compilation_cache: the tasks' processes use the persistent compilation
       cache (:func:`foam_md.app.process.enable_compilation_cache`).
+    interrupt: what stops the run (default an :class:`Interrupt` of this
+      process's signals; a sweep's point in a worker gets the sweep's).
   """
   t = time.perf_counter()
   base = Path(config_path).parent if config_path is not None else None
@@ -175,10 +138,10 @@ def run_config(cfg: Config, out_dir, overwrite: bool = False, log: Callable = pr
     job.client = client
     out = tables.prepare_run_dir(out_dir, overwrite, files=[cfg.output.trajectory_file])
     # the handlers stay until results.json is written: a signal never cuts an output
-    with Interrupt() as interrupt:
+    with interrupt or Interrupt() as interrupt:
       with trajectories.writer(out, cfg.output.trajectory_file) as writer:
         run = Run(out, writer, [interrupt.observer()], lambda: interrupt.reason, log,
-                  cfg.output.frame_every)
+                  cfg.output.frame_every, lambda: interrupt.signal)
         results, history = _drive(job, run, computes(cfg, interrupt, timings, log), timings)
       _finish(cfg, out, results, history, interrupt, config_path, timings, t)
   return results
@@ -208,10 +171,11 @@ def _finish(cfg: Config, out: Path, results: dict, history, interrupt: Interrupt
   if cfg.deform.gradient is not None:  # the structure was built deformed by it
     F = np.asarray(results.get('deformation_gradient', np.eye(3)))
     results['deformation_gradient'] = (F @ np.asarray(cfg.deform.gradient)).tolist()
-  results.update(interrupted=interrupt.signal is not None,
+  stopped = interrupt.reason  # (a worker's point reads its sweep's stop here)
+  results.update(interrupted=stopped is not None,
                  signal=interrupt.signal and interrupt.signal.name)
-  if interrupt.signal is not None:
-    results['stop_reason'] = interrupt.reason
+  if stopped is not None:
+    results['stop_reason'] = stopped
   t_out = time.perf_counter()
   tables.write_history(out / 'history.csv', history)
   results.update(method=cfg.equilibrate.method, config=cfg.to_dict(),

@@ -19,6 +19,7 @@ every prefix of it readable (see :class:`TrajectoryWriter` for how).
 import contextlib
 import io
 import json
+import os
 import pickle
 import struct
 import subprocess
@@ -39,15 +40,27 @@ from foam_md.io import gsd
 TRAJECTORY_FORMATS = {'.extxyz': 'extxyz', '.gsd': 'gsd'}
 READ_FORMATS = {**TRAJECTORY_FORMATS, '.xyz': 'extxyz'}
 DEFAULT_TRAJECTORY = 'trajectory.extxyz'
+# the longest file name (bytes) of Linux's file systems (ext4, xfs, btrfs, tmpfs)
+NAME_MAX = 255
+
 
 def trajectory_file(value) -> Optional[str]:
   """The trajectory's file name for ``[output] trajectory``: ``True`` is
   ``trajectory.extxyz``, ``False`` none, a string a file name in the run
-  directory whose extension (``.extxyz`` or ``.gsd``) picks the format."""
+  directory whose extension (``.extxyz`` or ``.gsd``) picks the format.
+  A name no file system takes (a NUL character, more than ``NAME_MAX``
+  bytes) is refused here; what the run directory's own file system refuses,
+  by :func:`foam_md.io.tables.prepare_run_dir`."""
   if value is True:
     return DEFAULT_TRAJECTORY
   if value is False:
     return None
+  if '\0' in value:
+    raise FoamInputError(f'output.trajectory: {value!r} holds a NUL character, which no file '
+                         'name can')
+  if len(os.fsencode(value)) > NAME_MAX:
+    raise FoamInputError(f'output.trajectory: the name is {len(os.fsencode(value))} bytes long; '
+                         f'file names have at most {NAME_MAX}')
   name = Path(value)
   if name.name != value or name.name in ('.', '..'):
     raise FoamInputError(f'output.trajectory: {value!r} must be a file name in the run '
@@ -87,6 +100,9 @@ def take(size):
 if kind == 'gsd':
   import pickle, select, time
   import gsd.hoomd
+  # gsd creates its files with mode 0640: made here first, the file gets the
+  # umask's mode like every other output (gsd keeps an existing file's mode)
+  os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666))
   trajectory = gsd.hoomd.open(path, 'w', precision='double')
   flushed, pending = time.monotonic(), False
   def append(data):
@@ -254,8 +270,18 @@ def read_trajectory(path, index=slice(None)):
   path = Path(path)
   if not path.is_file():
     raise FoamInputError(f'{path}: file missing')
-  if trajectory_format(path) == 'gsd':
-    return gsd.read_gsd(path, index)
+  frames = gsd.read_gsd(path, index) if trajectory_format(path) == 'gsd' else _read_extxyz(path, index)
+  for k, atoms in enumerate([frames] if isinstance(frames, Atoms) else frames):
+    # a damaged file's NaN would reach plots and meshes as a traceback
+    for what, values in (('positions', atoms.positions), ('radius', atoms.arrays['radius']),
+                         ('cell', atoms.cell.array)):
+      if not np.all(np.isfinite(values)):
+        frame = index if isinstance(frames, Atoms) else k
+        raise FoamInputError(f'{path}: frame {frame} has non-finite {what}')
+  return frames
+
+
+def _read_extxyz(path, index):
   try:
     frames = ase.io.read(path, index=index, format='extxyz')
   except IndexError:
