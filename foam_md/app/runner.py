@@ -10,12 +10,14 @@ assembles the run-level keys and its tables; the driver writes
 ``history.csv`` and ``results.json`` (with the config, the interruption and
 the timings of each phase: structure, compile and run, moduli, output).
 
-A SIGINT or SIGTERM during a run (:class:`foam_md.app.process.Interrupt`) stops it at the end of
-the chunk in progress (or of the compile in progress: the first chunk end or
-step 0 after it), like any observer's stop: the state reached is analysed and
-``results.json`` (``interrupted``: true, ``signal``, ``stop_reason``
-"interrupted by SIGINT") and ``history.csv`` are written for what was done. A
-second signal aborts at once (``KeyboardInterrupt``), writing nothing more.
+A SIGINT or SIGTERM during a run (:class:`foam_md.app.process.Interrupt`)
+stops it at the end of the chunk in progress (or of the compile in progress:
+the first chunk end or step 0 after it), like any observer's stop: the state
+reached is analysed and ``results.json`` (``interrupted``: true, ``signal``,
+``stop_reason`` "interrupted by SIGINT") and ``history.csv`` are written for
+what was done. A second signal aborts at once (``KeyboardInterrupt``),
+writing nothing more. A Dask point's run gets its sweep's interrupt
+(:class:`foam_md.app.tasks.PointInterrupt`, ``run_config(interrupt=...)``).
 """
 import contextlib
 import time
