@@ -14,6 +14,8 @@ HOOMD's box is a parallelepiped centred on the origin with lattice vectors
 gives the rotation that brings the cell into that form (a QR decomposition
 in float64: freud's ``Box.from_matrix`` casts to float32).
 """
+from typing import Optional
+
 import numpy as np
 
 from foam_md.errors import FoamInputError
@@ -21,6 +23,10 @@ from foam_md.errors import FoamInputError
 # relative to the cell's largest entry: off-diagonal entries below it are zero
 # (orthorhombic), entries across an axis below it are across it
 ZERO = 1e-12
+# A box exactly twice the interaction range wide is fine (a pair at the
+# cutoff exerts no force); this relative tolerance keeps the round-off of a
+# computed width from refusing it.
+WIDTH_RTOL = 1e-12
 
 
 class Cell:
@@ -68,14 +74,20 @@ class Cell:
     a, b, c = self.matrix
     return self.volume / np.linalg.norm([np.cross(b, c), np.cross(c, a), np.cross(a, b)], axis=1)
 
+  def too_thin(self, cutoff: float) -> Optional[str]:
+    """Why the cell is too thin for interactions of range ``cutoff`` (a width
+    below twice it: a bubble would meet two images of another), or None."""
+    width = float(self.widths().min())
+    if width >= 2. * cutoff * (1. - WIDTH_RTOL):
+      return None
+    return (f'its narrowest width {width:.10g} is below twice the interaction range '
+            f'(2 x {cutoff:.10g} = {2. * cutoff:.10g})')
+
   def check_width(self, cutoff: float, where: str = '') -> None:
-    """Raise unless every width is at least twice ``cutoff``, the interaction
-    range (a bubble would meet two images of another)."""
-    width = self.widths().min()
-    if width < 2. * cutoff:
-      raise FoamInputError(f'{where}{": " if where else ""}box too small: its narrowest width '
-                           f'{width:.4g} is below twice the interaction range {cutoff:.4g}; '
-                           'repeat the cell')
+    """Raise where :meth:`too_thin` says why, naming ``where``."""
+    thin = self.too_thin(cutoff)
+    if thin:
+      raise FoamInputError(f'{where}{": " if where else ""}box too small: {thin}; repeat the cell')
 
   def corners(self) -> np.ndarray:
     """The 8 corners ``[8, 3]`` of the cell from the origin, in the order

@@ -219,14 +219,17 @@ class Deformable:
     axis: None, or the index of the one axis the deformations scale (a
       neighbour-list reference then shrinks along it alone, so that walls
       along it, a cylinder, stay where they are).
+    where: how errors name what deforms the box (a config key: ``'deform'``,
+      ``'equilibrate.pressure'``).
     equilibrate: arguments of :meth:`Scene.equilibrate` for every relaxation
       (``method``, ``force_tol``, ``max_steps``, ...).
   """
 
-  def __init__(self, scene, positions=None, gradients: Sequence = (), axis=None, **equilibrate):
+  def __init__(self, scene, positions=None, gradients: Sequence = (), axis=None,
+               where: str = 'deform', **equilibrate):
     if not scene.space.periodic:
-      raise FoamInputError('deform: deforming a box needs a periodic scene (free space has no box)')
-    self.base, self.axis, self.settings = scene, axis, equilibrate
+      raise FoamInputError(f'{where}: deforming a box needs a periodic scene (free space has no box)')
+    self.base, self.axis, self.settings, self.where = scene, axis, equilibrate, where
     self.shrink, self.scene = np.eye(3), scene
     for F in gradients:
       self.perturbation(F)
@@ -262,12 +265,13 @@ class Deformable:
       P = F @ np.linalg.inv(S)
     return P
 
-  def check(self, F, where: str = 'deform') -> None:
+  def check(self, F, where: Optional[str] = None) -> None:
     """Refuse a deformation ``F`` that the box or the external terms cannot
     follow: a deformed box too thin for the interaction range, walls that
     are not the same in the deformed frame (only walls the deformation maps
     onto themselves follow it: a cylinder along a compressed axis, planes
     across a sheared one) and fields (cages, gravity)."""
+    where = self.where if where is None else where
     F = check_gradient(F, where)
     b = self.base
     Cell(b.space.box @ F.T, where).check_width(b.cutoff, where)

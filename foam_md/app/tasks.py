@@ -32,9 +32,22 @@ only the point it runs) and ``allowed-failures`` 0 (a point whose worker
 died is failed at once, not retried on another; the rerun retries it): then
 a dying worker takes only its own point with it. Give an existing
 cluster's scheduler the same two settings for the same guarantee.
+
+A SIGINT or SIGTERM stops the sweep as it stops a serial one: the local
+cluster's workers ignore the terminal's SIGINT (no worker traceback, no
+worker dying with its point), the sweep writes the signal's name to
+``points/stop``, the points running stop at their next chunk end (their
+``results.json`` says ``interrupted``), those not started end at once, and
+the sweep waits for them (at most ``STOP_WAIT`` s) before it reports each
+point as what its ``results.json`` says. ``--scheduler`` must be an address
+such as ``tcp://host:8786``, answering within ``CONNECT_TIMEOUT`` s;
+``--workers`` at most :func:`max_workers`.
 """
 import json
 import logging
+import os
+import resource
+import signal
 import sys
 import time
 import traceback
@@ -42,10 +55,12 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Optional
 
+import distributed
 import numpy as np
 
 from foam_md import bubbles
 from foam_md.app import jobs, process
+from foam_md.app.process import Interrupt
 from foam_md.app.config import Config
 from foam_md.equilibrate import History
 from foam_md.errors import FoamInputError
@@ -53,9 +68,60 @@ from foam_md.io import trajectory as trajectories
 from foam_md.io import tables
 
 POINTS = 'points'
+STOP = 'stop'  # points/stop: the signal that interrupted the sweep
+NOT_RUN = 'not run (interrupted)'
+# how long a connection to --scheduler may take, and how long an interrupted
+# sweep waits for its running points to stop at a chunk end (s)
+CONNECT_TIMEOUT = 10
+STOP_WAIT = 60
+# file descriptors a local worker takes (its nanny's and its own sockets,
+# pipes, the scheduler's end): a rough upper estimate
+WORKER_FDS = 64
 # a local cluster's scheduler settings (see the module docstring)
 SCHEDULER_SETTINGS = {'distributed.scheduler.worker-saturation': 1.0,
                       'distributed.scheduler.allowed-failures': 0}
+
+
+def max_workers() -> int:
+  """The most ``--workers`` a local cluster may have: the CPUs this process
+  may use (a worker is a process with one thread) and the file descriptors
+  it may open (WORKER_FDS a worker; the soft limit is raised to the hard one
+  first)."""
+  soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+  if hard != resource.RLIM_INFINITY and soft < hard:
+    try:
+      resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+      soft = hard
+    except (ValueError, OSError):
+      pass
+  cpus = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count()
+  fds = soft // WORKER_FDS if soft != resource.RLIM_INFINITY else cpus
+  return max(1, min(cpus or 1, fds))
+
+
+def check_scheduler(address: str) -> None:
+  """Refuse a ``--scheduler`` that is not an address such as ``tcp://host:8786``."""
+  from distributed.comm.addressing import parse_address, parse_host_port
+  try:
+    scheme, location = parse_address(address, strict=True)
+    if scheme in ('tcp', 'tls'):
+      parse_host_port(location)  # a port is required
+    elif scheme not in ('inproc', 'ucx', 'ws', 'wss'):
+      raise ValueError(f'unknown protocol {scheme!r}')
+  except (ValueError, TypeError) as error:
+    raise FoamInputError(f'--scheduler: {address!r} is not a Dask scheduler address such as '
+                         f'tcp://host:8786 ({error})') from None
+
+
+class IgnoreInterrupts(distributed.WorkerPlugin):
+  """A worker plugin: the terminal's SIGINT reaches the local workers too (one
+  process group); the sweep stops them itself (see the module docstring).
+  ``setup`` runs in the worker's event loop, its main thread."""
+
+  def setup(self, worker):
+    import threading
+    if threading.current_thread() is threading.main_thread():
+      signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @contextmanager
@@ -63,19 +129,53 @@ def connect(workers: Optional[int] = None, scheduler: Optional[str] = None):
   """A ``distributed.Client`` of a new local cluster of ``workers`` processes
   (one thread each), or of the cluster at ``scheduler``; closed on exit."""
   import dask
-  import distributed
   if scheduler is not None:
-    with distributed.Client(scheduler) as client:
+    check_scheduler(scheduler)
+    try:
+      client = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT)
+    except (OSError, TimeoutError) as error:
+      raise FoamInputError(f'--scheduler: no Dask scheduler answered at {scheduler} within '
+                           f'{CONNECT_TIMEOUT} s ({type(error).__name__})') from None
+    with client:
       yield client
     return
-  if workers is None or workers < 1:
-    raise FoamInputError(f'--workers: must be >= 1, got {workers}')
+  bound = max_workers()
+  if workers is None or not 1 <= workers <= bound:
+    raise FoamInputError(f'--workers: must be between 1 and {bound} (the CPUs and file '
+                         f'descriptors this process may use), got {workers}')
   with dask.config.set(SCHEDULER_SETTINGS):
-    # silence_logs: a point's failure is reported by the sweep, not by the nanny's warnings
-    with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                  dashboard_address=None, silence_logs=logging.ERROR) as cluster:
-      with distributed.Client(cluster) as client:
-        yield client
+    # the workers start with SIGINT ignored (inherited), restarted ones by the plugin
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+      # silence_logs: a point's failure is reported by the sweep, not by the nanny's
+      # warnings; no dashboard, and the scheduler's HTTP server on a free port (its
+      # default, 8787, may be another cluster's: a warning on stderr)
+      cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                         dashboard_address=':0', scheduler_kwargs={'dashboard': False},
+                                         silence_logs=logging.ERROR)
+    finally:
+      signal.signal(signal.SIGINT, previous)
+    with cluster, distributed.Client(cluster) as client:
+      client.register_plugin(IgnoreInterrupts(), name='foam-md-ignore-interrupts')
+      yield client
+
+
+class PointInterrupt(Interrupt):
+  """A point's :class:`~foam_md.app.process.Interrupt` in a worker (which
+  gets no signal): the sweep's, read from its stop file."""
+
+  def __init__(self, stop: Path):
+    super().__init__()
+    self.stop = Path(stop)
+
+  @property
+  def reason(self) -> Optional[str]:
+    if self.signal is None and self.stop.is_file():
+      try:
+        self.signal = signal.Signals[self.stop.read_text().strip()]
+      except (OSError, KeyError):
+        self.signal = signal.SIGINT
+    return super().reason
 
 
 def point_dir(out: Path, index: int) -> Path:
@@ -107,13 +207,16 @@ def run_point(cfg: Config, index: int, out: Path, config_path=None,
   is also written to the point's ``results.json``."""
   if read_point(out, cfg, index) is not None:
     return 'skipped'
+  interrupt = PointInterrupt(Path(out) / POINTS / STOP)
+  if interrupt.reason:
+    return NOT_RUN
   process.use_float64(not cfg.equilibrate.float32)
   if compilation_cache:
     process.enable_compilation_cache()
   point = cfg.point(index)
   try:
-    run_config(point, point_dir(out, index), overwrite=True, log=lambda line: None,
-               config_path=config_path)
+    results = run_config(point, point_dir(out, index), overwrite=True, log=lambda line: None,
+                         config_path=config_path, interrupt=interrupt)
   except Exception as error:  # a point's failure is its own: reported, the sweep goes on
     line = f'{type(error).__name__}: {error}'
     point_dir(out, index).mkdir(parents=True, exist_ok=True)
@@ -121,13 +224,13 @@ def run_point(cfg: Config, index: int, out: Path, config_path=None,
                        {'error': line, 'traceback': traceback.format_exc(),
                         'config': point.to_dict()})
     return line
-  return 'done'
+  return f'interrupted after {results["steps"]} steps' if results['interrupted'] else 'done'
 
 
 def _error(status: Optional[str]) -> str:
   """Why a point is not complete, from what its task returned (None: not run)."""
   if status is None:
-    return 'not run (interrupted)'
+    return NOT_RUN
   if status in ('done', 'skipped'):  # its results changed under it
     return 'its results.json is missing or incomplete'
   return status
@@ -194,14 +297,21 @@ class DaskSweep(jobs.Job):
     self._scene(self.cfg.point(0))  # the first point's refusals before the cluster works
 
   def states(self, run):
-    import distributed
     values = self.cfg.sweep.values
+    stop = Path(run.out) / POINTS / STOP
+    stop.unlink(missing_ok=True)  # that of an earlier, interrupted run
     futures = {self.client.submit(run_point, self.cfg, i, run.out, self.config_path,
                                   self.compilation_cache, self.run_config,
                                   key=f'foam-md-point-{i}-{time.time_ns()}', pure=False): i
                for i in range(len(values))}
     self.status, pending, bar = {}, set(futures), _progress(len(values))
-    while pending and not run.stopped():
+    deadline = None
+    while pending and (deadline is None or time.monotonic() < deadline):
+      if deadline is None and run.stopped():
+        # the points stop at a chunk end and report what they did (module docstring)
+        stop.parent.mkdir(parents=True, exist_ok=True)
+        stop.write_text((run.signal() or signal.SIGINT).name)
+        deadline = time.monotonic() + STOP_WAIT
       try:
         done, pending = distributed.wait(pending, timeout=1, return_when='FIRST_COMPLETED')
       except distributed.TimeoutError:
@@ -217,10 +327,10 @@ class DaskSweep(jobs.Job):
           self.log(f'{self.label} = {values[index]:.6g}: FAILED: {self.status[index]}')
     bar.close()
     self.client.cancel(list(pending))
+    stop.unlink(missing_ok=True)
 
   @staticmethod
   def _status(future) -> str:
-    import distributed
     if future.status == 'finished':
       return future.result()
     error = future.exception()

@@ -5,6 +5,7 @@
 never replaced unless ``overwrite`` is set (:func:`prepare_run_dir`).
 """
 import csv
+import errno
 import json
 import math
 import os
@@ -20,11 +21,42 @@ RUN_FILES = ('results.json', 'history.csv', 'trajectory.extxyz', 'trajectory.gsd
              'convergence.png', 'structure.png', 'summary.png', 'order.png',
              'stress_strain.png')
 
+
+def _make_and_probe(path: Path, names) -> None:
+  """Create the folders of ``path`` that are missing and each file ``names``
+  once (then remove it), so that a read-only or full file system, or a name
+  it refuses, raises its ``OSError`` here; the folders made are removed
+  again when it does."""
+  made = []  # the folders this call creates, outermost first
+  try:
+    for folder in [*reversed(path.parents), path]:
+      if folder.exists() and not folder.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, 'is a file, not a folder', str(folder))
+      if not folder.is_dir():
+        folder.mkdir()
+        made.append(folder)
+    for name in names:
+      os.close(os.open(path / name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+      os.unlink(path / name)
+  except OSError:
+    for folder in reversed(made):
+      try:
+        folder.rmdir()
+      except OSError:
+        pass  # something else wrote there meanwhile: leave it
+    raise
+
+
 def prepare_run_dir(path, overwrite=False, files=()) -> Path:
   """Create the run directory; refuse if it holds outputs (``RUN_FILES``
   and the further names in ``files``, e.g. the run's trajectory) and not
-  ``overwrite``."""
+  ``overwrite``. What the operating system refuses (a folder below a regular
+  file, one it does not let us create or write in, a name its file system
+  does not take) is a one-line error naming the path, and the folders this
+  call made are removed again: a refused run leaves nothing behind."""
   path = Path(path)
+  if '\0' in str(path):
+    raise FoamInputError(f'--out {str(path)!r}: holds a NUL character, which no path can')
   if path.exists() and not path.is_dir():
     raise FoamInputError(f'{path}: exists and is not a directory')
   names = dict.fromkeys([*RUN_FILES, *(f for f in files if f)])
@@ -32,7 +64,11 @@ def prepare_run_dir(path, overwrite=False, files=()) -> Path:
   if existing and not overwrite:
     raise FoamInputError(f'{path}: already holds {", ".join(existing)}; '
                          'use --force to overwrite or choose another --out')
-  path.mkdir(parents=True, exist_ok=True)
+  try:
+    _make_and_probe(path, [n for n in names if n not in existing])
+  except OSError as error:
+    where = error.filename if error.filename is not None else path
+    raise FoamInputError(f'{where}: {error.strerror or error} (--out {path})') from None
   for f in existing:
     (path / f).unlink()
   return path
