@@ -1,6 +1,7 @@
-"""The run loop: a compiled chunk of minimiser steps and a host generator.
+"""The run loop: a compiled chunk of steps and a host generator.
 
-:class:`Equilibrator` compiles one chunk program for an
+:class:`ChunkRunner` is the loop, for any stepper (a minimiser here, a flow
+in time in :mod:`foam_md.flow`); :class:`Equilibrator` compiles one chunk program for an
 :class:`~foam_md.interaction.Interaction`: up to ``chunk`` steps of a
 minimiser (:mod:`foam_md.minimize`) in a ``lax.while_loop`` that stops early
 on convergence (largest net force on a free bubble below ``force_tol``), on
@@ -99,6 +100,7 @@ class _Run:
   energy: float = np.nan
   reason: Optional[str] = None
   rebuilds: int = 0
+  done: bool = False
 
 
 def compile_in_parallel(lowered: Sequence) -> None:
@@ -130,18 +132,26 @@ STOP_REASONS = {
 DIVERGENCE_FACTOR = 1e6
 
 
-def _chunk_program(step_fn, free, radii, chunk, force_tol, record_every, use_nbr,
-                   stale_fn=None):
+def default_record(state):
+  """What a minimiser's frame holds: ``(position, force, energy, extra)``
+  (no extra)."""
+  return state.position, state.force, state.energy, ()
+
+
+def _chunk_program(step_fn, free, radii, chunk, done_fn, divergence_floor, record_every,
+                   use_nbr, stale_fn=None, record_fn=default_record):
   """``run_chunk(state, nbr, budget, start, reference, kwargs) -> (state, nbr,
-  k, max force, mean force, hist [chunk, 2], frames, stop code, rebuilds)``: up to
-  ``budget`` steps from ``state`` (a fresh state first evaluates its force:
-  the run's start, not a step). ``reference``: the start's largest force
-  (the divergence test's scale). A step that gives non-finite forces,
-  diverges, or leaves the model's range (from inside it) is not taken.
-  With ``stale_fn(R, nbr) -> bool`` the list is not rebuilt inside: the
-  program stops after the step that made it stale, ``rebuilds`` then 1 (the
-  host's rebuild is due); without, ``rebuilds`` counts jax-md's."""
-  n = radii.shape[0]
+  k, max force, mean force, hist [chunk, 2], frames, stop code, rebuilds,
+  done)``: up to ``budget`` steps from ``state`` (a fresh state first
+  evaluates its force: the run's start, not a step), stopping early once
+  ``done_fn(state, max force)`` (a minimiser: converged; a flow: its time
+  is up). ``reference``: the start's largest force (the divergence test's
+  scale, at least ``divergence_floor``). A step that gives non-finite
+  forces, diverges, or leaves the model's range (from inside it) is not
+  taken. Frames are ``(step, *record_fn(state))`` every ``record_every``
+  steps. With ``stale_fn(R, nbr) -> bool`` the list is not rebuilt inside:
+  the program stops after the step that made it stale, ``rebuilds`` then 1
+  (the host's rebuild is due); without, ``rebuilds`` counts jax-md's."""
   slots = 0 if record_every is None else chunk // record_every + 1
 
   def stats(F):
@@ -155,7 +165,7 @@ def _chunk_program(step_fn, free, radii, chunk, force_tol, record_every, use_nbr
 
   def stop_code(started, state, new, maxf, reference):
     finite = jnp.isfinite(maxf) & jnp.all(jnp.isfinite(new.position))
-    diverging = maxf > DIVERGENCE_FACTOR * jnp.maximum(reference, force_tol)
+    diverging = maxf > DIVERGENCE_FACTOR * jnp.maximum(reference, divergence_floor)
     left = new.energy_state.out_of_range & ~state.energy_state.out_of_range
     code = jnp.where(diverging, DIVERGING, jnp.where(left, LEFT_RANGE, 0))
     return jnp.where(~finite, NOT_FINITE, jnp.where(started, 0, code))
@@ -163,7 +173,7 @@ def _chunk_program(step_fn, free, radii, chunk, force_tol, record_every, use_nbr
   def run_chunk(state, nbr, budget, start, reference, kwargs):
     def cond(carry):
       state, nbr, k, maxf, _, _, code, rebuilds = carry
-      going = (k < budget) & (maxf > force_tol) & ~overflow(state, nbr)
+      going = (k < budget) & ~done_fn(state, maxf) & ~overflow(state, nbr)
       if stale_fn is not None:
         going = going & (rebuilds == 0)
       return (state.fresh | going) & (code == 0)
@@ -193,49 +203,49 @@ def _chunk_program(step_fn, free, radii, chunk, force_tol, record_every, use_nbr
                          step // record_every - start // record_every - 1, slots)
         frames = jax.tree_util.tree_map(
             lambda buf, x: buf.at[slot].set(x, mode='drop'), frames,
-            (step, state.position, state.force, state.energy))
+            (step,) + tuple(record_fn(state)))
       return (state, nbr, k + jnp.where(stepped, 1, 0), jnp.where(take, maxf, maxf_old), hist,
               frames, code, rebuilds + jnp.where(take & rebuilt, 1, 0))
 
     maxf0 = stats(state.force)[0]
     hist = jnp.zeros((chunk, 2), radii.dtype)
-    frames = (-jnp.ones(slots, jnp.int32), jnp.zeros((slots, n, 3), radii.dtype),
-              jnp.zeros((slots, n, 3), radii.dtype), jnp.zeros(slots, radii.dtype))
+    frames = (-jnp.ones(slots, jnp.int32),) + jax.tree_util.tree_map(
+        lambda x: jnp.zeros((slots,) + x.shape, x.dtype), tuple(jax.eval_shape(record_fn, state)))
     state, nbr, k, maxf, hist, frames, code, rebuilds = lax.while_loop(
         cond, body, (state, nbr, 0, maxf0, hist, frames, 0, 0))
-    return state, nbr, k, maxf, stats(state.force)[1], hist, frames, code, rebuilds
+    return (state, nbr, k, maxf, stats(state.force)[1], hist, frames, code, rebuilds,
+            done_fn(state, maxf))
   return run_chunk
 
 
-class Equilibrator:
-  """Compiled minimiser for one interaction, reusable across runs and parameters.
+class ChunkRunner:
+  """The host loop of a compiled chunk program: neighbour lists (jax-md's
+  rebuild inside, or the host's between calls), overflow regrowth, reports
+  and observers. :class:`Equilibrator` runs a minimiser on it and
+  :class:`foam_md.flow.FlowRunner` a flow in time.
 
   Args:
     interaction: the energy (:class:`~foam_md.interaction.Interaction`).
-    shift_fn: jax-md shift function.
-    radii: ``[n]`` bubble radii.
-    free: ``[n]`` bool, False for fixed bubbles (default all free).
-    method: ``'fire'``, ``'descent'`` or ``'overdamped'``.
-    force_tol: convergence threshold on the largest net force on a free
-      bubble (default ``precision.force_tol``).
+    fresh: ``fresh(R, energy_state) -> state``, a state whose first step
+      evaluates the forces at ``R`` (the run's start); step_fn:
+      ``step_fn(state, neighbor=None, **kwargs) -> state``. A state has
+      ``position`` ``[n, 3]``, ``force`` ``[n, 3]``, ``energy``,
+      ``energy_state`` and ``fresh``.
+    radii: ``[n]`` bubble radii. free: ``[n]`` bool (default all free).
     chunk: steps per compiled chunk.
-    neighbor_fn: jax-md neighbour list function, or None for all pairs.
-    dt: FIRE initial step / overdamped time step; step: descent step factor.
-    record_every: record a frame every this many steps (None: none inside
-      a chunk; every report still carries the chunk's last state).
-    neighbor_rebuild: a :class:`~foam_md.neighbors.HostRebuild` for
-      ``neighbor_fn``'s lists: the host rebuilds them between program calls
-      (None: jax-md rebuilds them inside the chunk).
-
-  Keyword arguments of :meth:`run` beyond its own are traced energy
-  parameters (e.g. a cage's ``r0``): changing their values does not
-  recompile, so a parameter sweep compiles once.
+    done_fn: ``done_fn(state, max force) -> bool``, traced: the run is over.
+    divergence_floor: the smallest start force the divergence test scales by.
+    neighbor_fn, record_every, neighbor_rebuild: as :class:`Equilibrator`.
+    record_fn: ``record_fn(state) -> (position, force, energy, extra)`` of a
+      frame, traced (default :func:`default_record`); ``extra`` (a pytree)
+      becomes the frame's ``record``.
   """
 
-  def __init__(self, interaction: Interaction, shift_fn: Callable, radii, free=None,
-               method: str = 'fire', force_tol: Optional[float] = None, chunk: int = 500,
-               neighbor_fn=None, dt: Optional[float] = None, step: Optional[float] = None,
-               record_every: Optional[int] = None, neighbor_rebuild=None):
+  def __init__(self, interaction: Interaction, fresh: Callable, step_fn: Callable, radii,
+               free=None, chunk: int = 500, done_fn: Optional[Callable] = None,
+               divergence_floor: float = 0., neighbor_fn=None,
+               record_every: Optional[int] = None, neighbor_rebuild=None,
+               record_fn: Callable = default_record):
     radii = jnp.asarray(radii)
     n = radii.shape[0]
     free = jnp.ones(n, bool) if free is None else jnp.asarray(free, bool)
@@ -244,16 +254,14 @@ class Equilibrator:
     if record_every is not None and record_every <= 0:
       raise FoamInputError(f'record_every must be > 0, got {record_every}')
     self.interaction, self.neighbor_fn, self.chunk = interaction, neighbor_fn, chunk
-    self.force_tol = precision.force_tol(radii.dtype) if force_tol is None else force_tol
     self._lists = ListKeeper(neighbor_fn) if neighbor_fn is not None else None
     self._host = neighbor_rebuild if neighbor_fn is not None else None
     self._capacity = None  # the largest the energy state grew to in earlier runs
-    use_nbr = neighbor_fn is not None
-    fresh, step_fn = stepper(minimizer_method(method, shift_fn, radii, dt, step),
-                             force_function(interaction, free))
     self._fresh = fresh
-    run_chunk = _chunk_program(step_fn, free, radii, chunk, self.force_tol, record_every,
-                               use_nbr, self._host.stale if self._host is not None else None)
+    self._record = jax.jit(record_fn)
+    run_chunk = _chunk_program(step_fn, free, radii, chunk, done_fn, divergence_floor,
+                               record_every, neighbor_fn is not None,
+                               self._host.stale if self._host is not None else None, record_fn)
     self._run_chunk = jax.jit(run_chunk)
     # a parameter sweep as one batch: every point advances in the same chunk
     # (all pairs only, so the host rebuild never applies to it)
@@ -338,9 +346,13 @@ class Equilibrator:
     run.max_force, run.energy = float(maxf), e
     if code:
       run.reason = STOP_REASONS[code]
-    recorded = [Frame(int(s), p, f, float(en)) for s, p, f, en in zip(*frames) if s >= 0]
+    steps, extras = frames[0], frames[4]
+    recorded = [_frame(int(steps[m]), *(x[m] for x in frames[1:4]),
+                       jax.tree_util.tree_map(lambda x: x[m], extras))
+                for m in range(len(steps)) if steps[m] >= 0]
     if not recorded or recorded[-1].step != run.steps:
-      recorded.append(Frame(run.steps, np.asarray(state.position), np.asarray(state.force), e))
+      last = jax.tree_util.tree_map(np.asarray, self._record(state))
+      recorded.append(_frame(run.steps, *last))
     return Report(run.steps, k, state.position, state.force, e, run.max_force, meanf, rows,
                   recorded, nbr, realloc, run.reason)
 
@@ -359,12 +371,14 @@ class Equilibrator:
     neighbor, reallocations = self._neighbor(R, neighbor)
     state = self._fresh(R, self._energy_state(R, neighbor, self._capacity))
     reference = 0.
-    while state.fresh or (run.steps < max_steps and not run.max_force <= self.force_tol
-                          and run.reason is None):
+    while state.fresh or (run.steps < max_steps and not run.done and run.reason is None):
       # a fresh state's chunk of 0 steps evaluates the start
       budget = 0 if state.fresh else min(self.chunk, max_steps - run.steps)
-      new_state, neighbor, k, maxf, meanf, hist, frames, code, rebuilds, grown = self._chunk(
-          state, neighbor, budget, run.steps, reference, kw)
+      if not state.fresh:
+        state = self._prepare(state, neighbor, kw)
+      new_state, neighbor, k, maxf, meanf, hist, frames, code, rebuilds, grown, done = (
+          self._chunk(state, neighbor, budget, run.steps, reference, kw))
+      run.done = done
       reallocations += grown
       run.rebuilds += rebuilds
       start_failed = bool(new_state.fresh)  # the start itself gave non-finite forces
@@ -384,7 +398,7 @@ class Equilibrator:
     list or a grown energy state), and with a host rebuild of the list
     after a call that made it stale. Returns ``(state, neighbor, k, max
     force, mean force, hist [k, 2], frames, stop code, rebuilds,
-    reallocations)``."""
+    reallocations, done)``."""
     k, hists, frames, rebuilds, reallocations, retries = 0, [], [], 0, 0, 0
     while True:
       out = self._run_chunk(state, neighbor, budget - k, start + k, reference, kw)
@@ -403,20 +417,27 @@ class Equilibrator:
       hists.append(np.asarray(out[5])[:taken])
       # the recorded frames fill the first slots: only those leave the device
       recorded = int(np.sum(np.asarray(out[6][0]) >= 0))
-      frames.append([np.asarray(x[:recorded]) for x in out[6]])
+      frames.append(jax.tree_util.tree_map(lambda x: np.asarray(x[:recorded]), out[6]))
       rebuilds += rebuilt
       if self._host is None or not rebuilt:
         break
       neighbor, grown = self._rebuilt(neighbor, state.position)
       reallocations += grown
-      if k >= budget or code or not float(out[3]) > self.force_tol:
+      if k >= budget or code or bool(out[9]):
         break
     return (state, neighbor, k, out[3], float(out[4]), np.concatenate(hists),
-            [np.concatenate(f) for f in zip(*frames)], code, rebuilds, reallocations)
+            jax.tree_util.tree_map(lambda *f: np.concatenate(f), *frames), code, rebuilds,
+            reallocations, bool(out[9]))
+
+  def _prepare(self, state, neighbor, kw):
+    """The state a chunk starts from (after the run's start): as it is; a
+    flow sets its time step here."""
+    return state
 
   def run(self, R, max_steps: int = 100_000, neighbor=None, observers: Sequence = (),
           progress: Optional[bool] = None, **energy_kwargs) -> Result:
-    """Equilibrate from positions ``R`` ``[n, 3]`` (see :meth:`irun`).
+    """Run from positions ``R`` ``[n, 3]`` (see :meth:`irun`) to the end
+    (converged: ``done_fn`` held), the step budget or a stop.
 
     Args:
       max_steps: step budget; 0 evaluates the forces only.
@@ -441,9 +462,49 @@ class Equilibrator:
       if reason is not None:
         break
     reason = report.stop_reason or reason
-    return Result(report.position, bool(report.max_force <= self.force_tol), report.steps,
+    return Result(report.position, run.done, report.steps,
                   report.max_force, report.energy, _history(rows), report.neighbor,
                   report.reallocations, reason, run.rebuilds)
+
+
+class Equilibrator(ChunkRunner):
+  """Compiled minimiser for one interaction, reusable across runs and parameters.
+
+  Args:
+    interaction: the energy (:class:`~foam_md.interaction.Interaction`).
+    shift_fn: jax-md shift function.
+    radii: ``[n]`` bubble radii.
+    free: ``[n]`` bool, False for fixed bubbles (default all free).
+    method: ``'fire'``, ``'descent'`` or ``'overdamped'``.
+    force_tol: convergence threshold on the largest net force on a free
+      bubble (default ``precision.force_tol``).
+    chunk: steps per compiled chunk.
+    neighbor_fn: jax-md neighbour list function, or None for all pairs.
+    dt: FIRE initial step / overdamped time step; step: descent step factor.
+    record_every: record a frame every this many steps (None: none inside
+      a chunk; every report still carries the chunk's last state).
+    neighbor_rebuild: a :class:`~foam_md.neighbors.HostRebuild` for
+      ``neighbor_fn``'s lists: the host rebuilds them between program calls
+      (None: jax-md rebuilds them inside the chunk).
+
+  Keyword arguments of :meth:`run` beyond its own are traced energy
+  parameters (e.g. a cage's ``r0``): changing their values does not
+  recompile, so a parameter sweep compiles once.
+  """
+
+  def __init__(self, interaction: Interaction, shift_fn: Callable, radii, free=None,
+               method: str = 'fire', force_tol: Optional[float] = None, chunk: int = 500,
+               neighbor_fn=None, dt: Optional[float] = None, step: Optional[float] = None,
+               record_every: Optional[int] = None, neighbor_rebuild=None):
+    radii = jnp.asarray(radii)
+    free = jnp.ones(radii.shape[0], bool) if free is None else jnp.asarray(free, bool)
+    self.force_tol = precision.force_tol(radii.dtype) if force_tol is None else force_tol
+    fresh, step_fn = stepper(minimizer_method(method, shift_fn, radii, dt, step),
+                             force_function(interaction, free))
+    tol = self.force_tol
+    super().__init__(interaction, fresh, step_fn, radii, free, chunk,
+                     lambda state, maxf: maxf <= tol, tol, neighbor_fn, record_every,
+                     neighbor_rebuild)
 
   def run_batch(self, R, max_steps: int = 100_000, stop_fn: Optional[Callable] = None,
                 devices: Optional[Sequence] = None, **batched_kwargs) -> list:
@@ -499,11 +560,11 @@ class Equilibrator:
       failed = np.asarray(new_state.fresh)  # starts that gave non-finite forces
       state = new_state.set(fresh=jnp.zeros(b, bool))
       k, maxf, meanf, hist = (np.asarray(x) for x in out[2:6])
-      frames, codes = [np.asarray(x) for x in out[6]], np.asarray(out[7])
+      frames, codes = jax.tree_util.tree_map(np.asarray, out[6]), np.asarray(out[7])
       for m in np.flatnonzero(k | started):
         self._chunk_report(runs[m], member(state, m), None, int(k[m]),
                            np.inf if failed[m] else maxf[m], float(meanf[m]), hist[m],
-                           [f[m] for f in frames], 0, int(codes[m]))
+                           member(frames, m), 0, int(codes[m]))
         if started[m]:
           reference[m] = runs[m].max_force
         elif runs[m].reason is None and stop_fn is not None and real[m]:
@@ -525,6 +586,11 @@ def _batch_placement(points: int, devices: Optional[Sequence]):
   sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec('batch'))
   b = -(-points // len(devices)) * len(devices)
   return (lambda tree: jax.device_put(tree, sharding)), b
+
+
+def _frame(step, position, force, energy, extra) -> Frame:
+  return Frame(step, np.asarray(position), np.asarray(force), float(energy),
+               None if extra == () else extra)
 
 
 def _history(rows):

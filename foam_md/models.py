@@ -62,6 +62,11 @@ class ModelParts:
       strains ``basis`` (Morse-Witten:
       :func:`foam_md.morse_witten.hessian.local_hessians`), which
       :func:`foam_md.mechanics.moduli` adds up and factorises.
+    contact_forces: None (a flow then takes ``evaluate``'s report), or
+      ``contact_forces(R, state, neighbor=None, **kwargs) -> report`` (with
+      ``contacts`` and ``force`` ``[c]``) of the state that ``minimised``'s
+      ``apply`` returned at ``R``: its contacts without solving them again
+      (:mod:`foam_md.flow` needs them at every step).
   """
   neighbor_fn: Optional[object]
   energy: Interaction
@@ -70,6 +75,7 @@ class ModelParts:
   minimised_neighbor_fn: Optional[object]
   range_limited: bool = False
   local_hessians: Optional[Callable] = None
+  contact_forces: Optional[Callable] = None
 
 
 def value_and_grad_report(energy_fn: Callable, report_fn: Callable) -> Callable:
@@ -140,7 +146,9 @@ class Durian(Params, tag='durian', tag_field='name', kw_only=True):
     energy = stateless(energy_fn, uses_neighbor=True)
     evaluate = value_and_grad_report(energy_fn, report)
     if np.all(free):
-      return ModelParts(neighbor_fn, energy, evaluate, energy, neighbor_fn)
+      return ModelParts(neighbor_fn, energy, evaluate, energy, neighbor_fn,
+                        contact_forces=lambda R, state, neighbor=None, **kw: report(
+                            R, neighbor, **kw))
     # the minimiser leaves out the pairs of two fixed bubbles, whose energy
     # is a constant of the run, measured when its state is made
     moving_neighbor_fn, moving_fn = contact_energy(fixed=~np.asarray(free))
@@ -214,9 +222,20 @@ class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):
     if neighbors is not None:
       neighbor_fn = neighbors.neighbor_fn(space, self.interaction_range(radii))
     energy = stateless(fns.energy_fn, uses_neighbor=True)
+    radii = jnp.asarray(radii, dtype=float)
+    all_i, all_j = contacts_lib.all_pairs(radii.shape[0])
+
+    def contact_forces(R, state, neighbor=None, **kwargs):
+      # the interaction's state holds the forces of its last solve, candidate
+      # by candidate in the order of these contacts
+      i, j = contacts_lib.neighbor_pairs(neighbor) if neighbor is not None else (all_i, all_j)
+      con = contacts_lib.all_contacts(space.displacement, R, radii, i, j, walls, self.margin,
+                                      **kwargs)
+      return durian_lib.ContactForces(con, jnp.where(con.mask, state.force, 0.))
     # a fixed bubble's contacts shape its free neighbours through G: the
     # minimiser keeps every contact
     return ModelParts(neighbor_fn, energy, fns.evaluate, fns.interaction, neighbor_fn,
                       range_limited=True,
                       local_hessians=functools.partial(mw_hessian.local_hessians,
-                                                       space.displacement, jnp.asarray(radii)))
+                                                       space.displacement, radii),
+                      contact_forces=contact_forces)

@@ -16,11 +16,14 @@ import jax.numpy as jnp
 
 @dataclass(frozen=True)
 class Frame:
-  """One recorded state: ``step``, ``position`` and net ``force`` ``[n, 3]``, ``energy``."""
+  """One recorded state: ``step``, ``position`` and net ``force`` ``[n, 3]``,
+  ``energy``; ``record``: what else the run records (a flow: its
+  :class:`foam_md.flow.FlowRecord`, the deformed cell included), or None."""
   step: int
   position: np.ndarray
   force: np.ndarray
   energy: float
+  record: Optional[object] = None
 
 
 @dataclass(frozen=True)
