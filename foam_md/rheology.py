@@ -10,6 +10,8 @@
   the stress over whole cycles after a transient, by least squares on
   ``sigma0 + gamma0 (G' sin wt + G'' cos wt)`` (the Fourier projection
   ``G' = (2 / gamma0) <sigma sin wt>`` when the samples are uniform).
+- :func:`simple_shear_modulus`: the modulus a slow, small simple shear
+  sees, ``C_abab`` of the elastic moduli plus the pre-stress term.
 - :func:`herschel_bulkley`: ``sigma = sigma_y + K gammadot^n`` fitted to a
   flow curve (SciPy's ``curve_fit``, weighted by the error bars).
 
@@ -112,6 +114,22 @@ def oscillatory_moduli(time, stress, frequency: float, amplitude: float,
   coef, *_ = np.linalg.lstsq(basis, s, rcond=None)
   residual = float(np.sqrt(np.mean((s - basis @ coef) ** 2)))
   return Moduli(float(coef[1]), float(coef[2]), float(frequency), cycles, float(start), residual)
+
+
+def simple_shear_modulus(voigt, stress, plane: str = 'xy') -> float:
+  """``(1/V) d^2 U / d gamma^2`` of the simple shear ``F = I + gamma e_a
+  e_b^T`` of plane ``"ab"`` at a relaxed state with elastic moduli ``voigt``
+  ``[6, 6]`` (:func:`foam_md.mechanics.moduli`, whose strains are the
+  symmetric ``I + e``) and stress ``[3, 3]`` (``(1/V) dU/de``: tension
+  positive): ``C_abab + (3 sigma_bb - sigma_aa) / 4``. The two strains
+  differ at second order (``F^T F`` has ``gamma^2 e_b e_b^T``, the
+  symmetric strain ``gamma^2 (e_a e_a^T + e_b e_b^T) / 4``), which the
+  pre-stress weighs; it is what G' tends to as the frequency goes to 0."""
+  axes = 'xyz'
+  a, b = axes.index(plane[0]), axes.index(plane[1])
+  index = {(1, 2): 3, (0, 2): 4, (0, 1): 5}[tuple(sorted((a, b)))]
+  stress = np.asarray(stress, float)
+  return float(np.asarray(voigt)[index, index] + (3. * stress[b, b] - stress[a, a]) / 4.)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,413 @@
+"""Foams that flow (foam_md.flow) against independent references, in float64.
+
+The systems are small and shared (module-level caches): one relaxed random
+Durian foam of 32 bubbles, bubble pairs in a large box for both models, and
+free bubbles; every flow of one scene and static settings reuses one
+compiled program (rates, amplitudes, b, kT, the run's length are traced).
+"""
+import functools
+import math
+
+import numpy as np
+import pytest
+import jax.numpy as jnp
+from scipy.integrate import solve_ivp
+
+from foam_md import analytic, bubbles, flow, mechanics, rheology, structures
+from foam_md.errors import FoamInputError
+from foam_md.models import Durian, MorseWitten
+from foam_md.scene import Scene
+from foam_md.walls import Wall
+
+MODELS = {'durian': Durian(), 'morse_witten': MorseWitten()}
+
+
+@functools.cache
+def _foam():
+  """A relaxed random Durian foam of 32 bubbles (box 5.6, wide enough for the
+  steady shear's largest tilt)."""
+  R, radii, box = bubbles.to_arrays(structures.random_packing(32, 0.25, 0.05, seed=2))
+  scene = Scene(R, radii, box, Durian())
+  result = scene.equilibrate(force_tol=1e-12)
+  assert result.converged
+  return scene, np.asarray(result.position)
+
+
+def _steady(drag, dt, strain, rate=0.01, record_every=10):
+  return flow.FlowSettings(mode='steady', rate=rate, strain=strain, drag=drag, dt=dt,
+                           record_every=record_every, chunk=500)
+
+
+@functools.cache
+def _steady_run(drag, dt, strain):
+  scene, R = _foam()
+  return flow.run(scene, _steady(drag, dt, strain), R)
+
+
+@pytest.mark.parametrize('drag', ['mean_field', 'contact'])
+def test_energy_balance_to_first_order_in_dt(drag):
+  """U(t) - U(0) = int V sigma_ab gammadot dt - int D dt over a window of
+  strain 0.1 with rearrangements: the residual of the Euler step is first
+  order, halving dt halves it, and it is small against the work."""
+  residuals = []
+  for dt in (0.04, 0.02):
+    res = _steady_run(drag, dt, 0.1)
+    assert res.completed and res.result.stop_reason is None
+    balance = res.energy_balance()
+    residuals.append(balance['residual'])
+    assert abs(balance['residual']) < 5e-3 * balance['work']
+  ratio = residuals[0] / residuals[1]
+  print(drag, 'residuals', residuals, 'ratio', ratio)
+  assert 1.8 < ratio < 2.2
+
+
+@pytest.mark.parametrize('drag', ['mean_field', 'contact'])
+def test_steady_state_power_is_dissipation(drag):
+  """At steady state (strain 1 to 2 of a steady shear) the mean power equals
+  the mean dissipation rate: the elastic energy only fluctuates."""
+  res = _steady_run(drag, 0.04, 2.)
+  r = res.records
+  late = r.strain >= 1.
+  work = r.work[late][-1] - r.work[late][0]
+  dissipated = r.dissipated[late][-1] - r.dissipated[late][0]
+  change = r.energy[late][-1] - r.energy[late][0]
+  print(drag, 'work', work, 'dissipated', dissipated, 'energy change', change,
+        'contact changes', r.made[-1], r.broken[-1])
+  assert r.made[-1] > 10 and r.broken[-1] > 10  # it flowed: contacts rearranged
+  assert abs(work - dissipated) < 0.05 * work
+  assert abs(work - dissipated - change) < 5e-3 * work
+  # the recorded power is V sigma_ab gammadot of the recorded stress
+  np.testing.assert_allclose(r.power, res.volume * r.shear_stress * 0.01, rtol=1e-12)
+  summary = res.summary()
+  steady = summary['steady_state']
+  assert steady['error'] > 0 and steady['mean'] > 0
+
+
+def test_contact_stress_is_jax_mds_stress_of_the_deformed_box():
+  """The recorded contact stress is -jax_md.quantity.stress (Scene.stress)
+  of the real state, at every record, remaps included."""
+  scene, _ = _foam()
+  res = _steady_run('contact', 0.04, 2.)
+  runner = flow.flow_runner(scene, _steady('contact', 0.04, 2.))
+  # the last record's state: real positions in the deformed cell
+  tilt = float(res.records.tilt[-1])
+  P = np.asarray(runner._P_of(tilt))
+  R_ref = res.positions @ np.linalg.inv(P).T
+  np.testing.assert_allclose(res.records.contact_stress[-1],
+                             -scene.stress(R_ref, perturbation=P), atol=1e-12)
+  assert np.any(np.diff(res.records.tilt) < 0)  # the cell was remapped
+
+
+def test_contact_drag_velocities_are_a_scipy_solve():
+  """The contact drag's non-affine velocities (CG on the device) are the
+  minimum-norm solution of the graph-Laplacian system (NumPy's lstsq),
+  with the affine drive of the sheared images."""
+  scene, R = _foam()
+  runner = flow.flow_runner(scene, _steady('contact', 0.04, 0.1))
+  R = jnp.asarray(R)
+  tilt, gammadot, b = 0.3, 0.05, 2.
+  P = runner._P_of(tilt)
+  F, state, _, _ = runner._evaluate(R, tilt, runner.interaction.init(R), None, {})
+  report = runner._contacts_fn(R, state, None, perturbation=P)
+  w, viscous, D = runner._velocities(F, report, gammadot, b)
+  con = report.contacts
+  carrying = np.asarray(con.mask & (report.force > 0))
+  i, j = np.asarray(con.i)[carrying], np.asarray(con.j)[carrying]
+  r_ij = np.asarray(con.direction * con.distance[:, None])[carrying]
+  n = scene.n
+  L = np.zeros((n, n))
+  np.add.at(L, (i, i), 1.)
+  np.add.at(L, (j, j), 1.)
+  np.add.at(L, (i, j), -1.)
+  np.add.at(L, (j, i), -1.)
+  rhs = np.asarray(F) / b
+  Er = np.zeros_like(r_ij)
+  Er[:, 0] = r_ij[:, 1]  # plane xy: E r = r_y e_x
+  np.add.at(rhs, i, gammadot * Er)
+  np.add.at(rhs, j, -gammadot * Er)
+  reference = np.linalg.lstsq(L, rhs, rcond=None)[0]
+  np.testing.assert_allclose(np.asarray(w), reference, atol=1e-8 * np.abs(reference).max())
+  relative = reference[i] - reference[j] - gammadot * Er
+  np.testing.assert_allclose(float(D), b * np.sum(relative ** 2), rtol=1e-7)
+  np.testing.assert_allclose(np.asarray(viscous), -b * relative.T @ r_ij / scene.space.volume,
+                             atol=1e-8 * np.abs(viscous).max())
+
+
+def _dilute():
+  """27 small bubbles far apart: no contact during the run."""
+  g = (np.arange(3) + 0.5) * 2.
+  R = np.stack(np.meshgrid(g, g, g, indexing='ij'), -1).reshape(-1, 3)
+  R = R + np.random.default_rng(0).uniform(-0.3, 0.3, R.shape)
+  return Scene(R, 0.2, np.full(3, 6.), Durian())
+
+
+@pytest.mark.parametrize('drag', ['mean_field', 'contact'])
+def test_no_contacts_move_affinely_without_stress(drag):
+  """Bubbles without contacts move with the imposed flow: after a strain of
+  1.3 (remapped cells) every bubble is at r0 + gamma y0 e_x up to a lattice
+  vector of the deformed cell, and the stress and dissipation are zero."""
+  scene = _dilute()
+  settings = flow.FlowSettings(mode='steady', rate=0.1, strain=1.3, drag=drag, dt=0.1,
+                               record_every=10)
+  res = flow.run(scene, settings)
+  assert res.completed
+  expected = scene.positions.copy()
+  expected[:, 0] += 1.3 * scene.positions[:, 1]
+  frac = (res.positions - expected) @ np.linalg.inv(res.cell)
+  np.testing.assert_allclose(frac, np.round(frac), atol=1e-12)
+  r = res.records
+  assert np.all(r.contacts == 0)
+  for value in (r.stress, r.dissipation, r.work, r.energy):
+    assert np.all(value == 0.)
+
+
+# -- two bubbles driven past each other -----------------------------------------
+
+PAIR_BOX = 8.
+PAIR_START = np.array([[4. + 1.4, 4. - 0.6, 4.], [4. - 1.4, 4. + 0.6, 4.]])
+PAIR_RATE, PAIR_STRAIN = 0.1, 5.
+
+
+def _pair_force(name, overlap):
+  """Magnitude of the pair force at ``overlap`` (independent of the solvers)."""
+  if overlap <= 0:
+    return 0.
+  if name == 'durian':
+    return 0.5 * overlap
+  return analytic.pair_force(overlap, 1., 1.)
+
+
+def _pair_reference(name, drag, times):
+  """SciPy's solve_ivp of the same equations in real, unwrapped coordinates."""
+  def rhs(t, y):
+    r = y.reshape(2, 3)
+    r12 = r[1] - r[0]
+    d = np.linalg.norm(r12)
+    f = _pair_force(name, 2. - d)
+    F1 = -f * r12 / d
+    u = PAIR_RATE * np.array([[r[0, 1], 0., 0.], [r[1, 1], 0., 0.]])
+    if drag == 'mean_field' or f == 0.:
+      v = u + np.stack([F1, -F1])  # b = 1: v_i = u_i + F_i / b
+    else:
+      # b (v1 - v2) = F1 and v1 + v2 = u1 + u2 (the pair's mean moves with the flow)
+      mean = 0.5 * (u[0] + u[1])
+      v = np.stack([mean + 0.5 * F1, mean - 0.5 * F1])
+    return v.ravel()
+  sol = solve_ivp(rhs, (0., times[-1]), PAIR_START.ravel(), t_eval=times, rtol=1e-11,
+                  atol=1e-12, method='DOP853', max_step=0.05)
+  return sol.y.T.reshape(-1, 2, 3)
+
+
+@functools.cache
+def _pair_scene(name):
+  return Scene(PAIR_START, 1., np.full(3, PAIR_BOX), MODELS[name])
+
+
+@pytest.mark.parametrize('name', ['durian', 'morse_witten'])
+@pytest.mark.parametrize('drag', ['mean_field', 'contact'])
+def test_two_bubbles_sheared_past_each_other(name, drag):
+  """Two bubbles brought into contact by the shear, pushed apart and past
+  each other (strain 5, remapped cells), against solve_ivp: the error is
+  the Euler step's, first order (dt and dt / 2)."""
+  scene = _pair_scene(name)
+  errors = []
+  for dt in (0.02, 0.01):
+    settings = flow.FlowSettings(mode='steady', rate=PAIR_RATE, strain=PAIR_STRAIN, drag=drag,
+                                 dt=dt, record_every=int(round(0.5 / dt)), chunk=500)
+    res = flow.run(scene, settings)
+    assert res.completed and res.result.stop_reason is None
+    assert res.records.made[-1] == 1 and res.records.broken[-1] == 1
+    # real positions in the deformed cells of the records
+    frames = _frames_of(scene, settings)
+    reference = _pair_reference(name, drag, res.records.time)
+    cells = res.records.cell
+    frac = np.einsum('tnk,tkl->tnl', frames - reference, np.linalg.inv(cells))
+    off = np.einsum('tnk,tkl->tnl', frac - np.round(frac), cells)  # real, modulo the lattice
+    errors.append(np.abs(off).max())
+  print(name, drag, 'errors', errors)
+  assert errors[1] < 5e-3
+  assert 1.6 < errors[0] / errors[1] < 2.4
+
+
+def _frames_of(scene, settings):
+  """The real positions ``[m, 2, 3]`` of a run's records (a second run,
+  observed)."""
+  seen = {}
+  flow.run(scene, settings, observers=[lambda report: seen.update(
+      {f.step: f.position for f in report.frames})])
+  every = settings.record_every
+  last = max(seen)
+  return np.stack([seen[k] for k in sorted(seen) if k % every == 0 or k == last])
+
+
+# -- Lees-Edwards ---------------------------------------------------------------
+
+def test_lees_edwards_crossing_is_continuous_and_remaps_change_nothing():
+  """A pair colliding across the sheared boundary (one bubble crosses it)
+  evolves exactly as the same pair in the middle of the cell: the same
+  contact throughout, the same stress, energy and relative motion at every
+  record through two remaps; a remap itself changes neither the stress nor
+  the energy."""
+  name, drag = 'durian', 'contact'
+  scene = _pair_scene(name)
+  settings = flow.FlowSettings(mode='steady', rate=PAIR_RATE, strain=2.5, drag=drag, dt=0.02,
+                               record_every=5)
+  middle = flow.run(scene, settings)
+  # the upper bubble just below y = L: the collision pushes it through
+  across_start = PAIR_START + np.array([0., PAIR_BOX - 0.05 - PAIR_START[1, 1], 0.])
+  across = flow.run(scene, settings, across_start)
+  assert across.completed and middle.completed
+  crossed = _frames_of_start(scene, settings, across_start)[:, 1, 1]
+  assert crossed.max() > PAIR_BOX - 0.1 and crossed.min() < 0.5  # bubble 1 went through y = L
+  for key in ('shear_stress', 'energy', 'contacts', 'made', 'broken'):
+    np.testing.assert_allclose(getattr(across.records, key), getattr(middle.records, key),
+                               atol=1e-12)
+  assert np.all(middle.records.contacts[1:-1].max() == 1)
+  assert np.sum(np.diff(middle.records.tilt) < 0) == 2  # two remaps
+  # a remap alone
+  runner = flow.flow_runner(scene, settings)
+  R = jnp.asarray(across_start)
+  state = runner.interaction.init(R)
+  before = runner._evaluate(R, 0.5 + 1e-3, state, None, {})
+  R2, tilt2 = runner._remap(R, 0.5 + 1e-3)
+  assert float(tilt2) == pytest.approx(-0.5 + 1e-3)
+  after = runner._evaluate(R2, tilt2, state, None, {})
+  np.testing.assert_allclose(after[2], before[2], rtol=1e-13)
+  np.testing.assert_allclose(after[3], before[3], atol=1e-14)
+  np.testing.assert_allclose(after[0], before[0], atol=1e-14)
+
+
+def _frames_of_start(scene, settings, start):
+  seen = {}
+  flow.run(scene, settings, start, observers=[lambda report: seen.update(
+      {f.step: f.position for f in report.frames})])
+  return np.stack([seen[k] for k in sorted(seen)])
+
+
+# -- oscillatory shear ----------------------------------------------------------
+
+def test_slow_small_oscillation_recovers_the_static_modulus():
+  """gamma0 = 1e-4 at omega = 2e-3 (far below the foam's relaxation rates):
+  G' is the quasi-static simple-shear modulus of the relaxed state, C66 of
+  mechanics.moduli plus the pre-stress term (3 sigma_yy - sigma_xx) / 4
+  (rheology.simple_shear_modulus), and G'' is small and of order omega."""
+  scene, R = _foam()
+  m = mechanics.moduli(scene, R)
+  stress = -scene.stress(R)
+  static = rheology.simple_shear_modulus(m.voigt, stress, 'xy')
+  settings = flow.FlowSettings(mode='oscillatory', amplitude=1e-4, frequency=2e-3, cycles=2.,
+                               record_every=20, chunk=2000)
+  res = flow.run(scene, settings, R)
+  assert res.completed
+  moduli = res.summary()['moduli']
+  print('G\'', moduli['storage'], 'G\'\'', moduli['loss'], 'static', static, 'C66', m.voigt[5, 5])
+  assert moduli['storage'] == pytest.approx(static, rel=1e-2)
+  assert abs(moduli['loss']) < 0.05 * static
+
+
+def test_simple_shear_modulus_is_the_quasistatic_slope():
+  """rheology.simple_shear_modulus against the slope of the relaxed shear
+  stress under simple shear strains +-1e-5 (the pre-stress term included)."""
+  scene, R = _foam()
+  m = mechanics.moduli(scene, R)
+  static = rheology.simple_shear_modulus(m.voigt, -scene.stress(R), 'xy')
+  sides = []
+  for sign in (1., -1.):
+    P = np.eye(3)
+    P[0, 1] = sign * 1e-5
+    relaxed = scene.equilibrate(R, force_tol=1e-12, perturbation=jnp.asarray(P))
+    sides.append(-scene.stress(relaxed.position, perturbation=P)[0, 1])
+  slope = (sides[0] - sides[1]) / 2e-5
+  assert slope == pytest.approx(static, rel=1e-5)
+  assert abs(slope - m.voigt[5, 5]) > 0.1 * abs(slope)  # the pre-stress term matters here
+
+
+# -- thermal noise --------------------------------------------------------------
+
+def test_free_bubbles_diffuse():
+  """Free bubbles' mean-square displacement is 6 (kT / b) t: 8 seeds x 27
+  bubbles, |dr|^2 / (2 D t) a chi-square of 3 degrees of freedom, so the
+  mean over 216 has relative standard deviation sqrt(2 / (3 x 216)) = 0.056;
+  the test allows 4 of them."""
+  scene = _dilute()
+  kT, b, t = 0.01, 2., 20.
+  msd = []
+  for seed in range(8):
+    settings = flow.FlowSettings(mode='relaxation', amplitude=0., duration=t, kT=kT, b=b,
+                                 dt=0.5, seed=seed, record_every=40)
+    res = flow.run(scene, settings)
+    d = res.positions - scene.positions
+    d -= np.round(d / 6.) * 6.
+    msd.append(np.sum(d ** 2, axis=1))
+  msd = np.concatenate(msd)
+  expected = 6. * kT / b * t
+  sigma = math.sqrt(2. / (3. * msd.size))
+  print('msd', msd.mean(), 'expected', expected, 'relative sd', sigma)
+  assert abs(msd.mean() / expected - 1.) < 4. * sigma
+  # the seeds give different noise, one seed the same
+  again = flow.run(scene, flow.FlowSettings(mode='relaxation', amplitude=0., duration=t, kT=kT,
+                                            b=b, dt=0.5, seed=7, record_every=40))
+  d = again.positions - scene.positions
+  d -= np.round(d / 6.) * 6.
+  np.testing.assert_allclose(np.sum(d ** 2, axis=1), msd[-27:], rtol=1e-12)
+
+
+# -- bad input --------------------------------------------------------------------
+
+@pytest.mark.parametrize('kwargs, words', [
+    ({'mode': 'steady', 'rate': -1., 'strain': 1.}, 'flow.rate: must be >= 0'),
+    ({'mode': 'steady', 'rate': float('nan'), 'strain': 1.}, 'flow.rate'),
+    ({'mode': 'steady', 'rate': 0., 'strain': 1.}, 'flow.rate: a steady shear needs'),
+    ({'mode': 'oscillatory', 'amplitude': 0.1, 'frequency': -1., 'cycles': 1.},
+     'flow.frequency: must be >= 0'),
+    ({'mode': 'oscillatory', 'amplitude': 0.1, 'frequency': float('inf'), 'cycles': 1.},
+     'flow.frequency'),
+    ({'mode': 'steady', 'rate': 1., 'strain': 1., 'b': -1.}, 'flow.b: must be > 0'),
+    ({'mode': 'steady', 'rate': 1., 'strain': 1., 'kT': -0.1}, 'flow.kT: must be >= 0'),
+    ({'mode': 'steady', 'rate': 1., 'strain': 1., 'kT': 0.1, 'drag': 'contact'}, 'flow.kT'),
+    ({'mode': 'steady', 'rate': 1., 'strain': 1., 'drag': 'stokes'}, 'flow.drag'),
+    ({'mode': 'steady', 'rate': 1., 'strain': 1., 'plane': 'xx'}, 'flow.plane'),
+    ({'mode': 'steady', 'rate': 1., 'strain': 1., 'plane': 'xw'}, 'flow.plane'),
+    ({'mode': 'steady', 'rate': 1.}, 'flow: give one run length'),
+    ({'mode': 'steady', 'rate': 1., 'cycles': 2.}, 'flow.cycles: not a run length'),
+    ({'mode': 'relaxation', 'amplitude': 0.1, 'strain': 1.}, 'flow.strain: not a run length'),
+    ({'mode': 'steady', 'rate': 1., 'strain': 1., 'dt': 0.}, 'flow.dt: must be > 0'),
+])
+def test_bad_settings_are_one_line_errors(kwargs, words):
+  with pytest.raises(FoamInputError) as error:
+    flow.FlowSettings(**kwargs)
+  assert words in str(error.value) and '\n' not in str(error.value)
+
+
+def test_scenes_that_cannot_flow_are_refused_before_running():
+  settings = flow.FlowSettings(mode='steady', rate=0.1, strain=1.)
+  R, radii, _ = bubbles.to_arrays(structures.fcc_cluster(0.2))
+  cases = [
+      (Scene(R, radii), 'free space'),
+      (Scene(PAIR_START, 1., np.full(3, PAIR_BOX), externals=[Wall((0., 0., 1.), 0.5)]),
+       'walls'),
+      (Scene(PAIR_START, 1., np.full(3, PAIR_BOX), fixed=[0]), 'fixed bubbles'),
+      (Scene(PAIR_START, 1., np.full(3, 4.3)), 'too thin'),
+  ]
+  for scene, words in cases:
+    with pytest.raises(FoamInputError) as error:
+      flow.run(scene, settings)
+    assert words in str(error.value) and '\n' not in str(error.value)
+
+
+def test_a_time_step_the_stiffest_contact_cannot_hold_is_refused():
+  """A fixed dt above the stability bound of the start is refused (one
+  line, naming flow.dt and the bound); the adaptive step stays below the
+  bound it reports."""
+  scene, R = _foam()
+  bound = flow.flow_runner(scene, _steady('mean_field', 0.04, 0.1)).start_bound(
+      jnp.asarray(R), _steady('mean_field', 0.04, 0.1).traced())
+  with pytest.raises(FoamInputError) as error:
+    flow.run(scene, _steady('mean_field', 1.5 * bound, 0.1), R)
+  assert 'flow.dt' in str(error.value) and f'{bound:.4g}' in str(error.value)
+  res = _steady_run('mean_field', 0.04, 0.1)
+  assert 0.04 < res.summary()['dt']['smallest_bound'] < 2.
+  adaptive = flow.run(scene, _steady('mean_field', None, 0.05), R)
+  r = adaptive.records
+  assert np.all(r.dt[1:] <= 0.2 * r.dt_bound[1:] * (1 + 1e-12))
+  assert adaptive.completed and r.strain[-1] == pytest.approx(0.05, rel=1e-12)
