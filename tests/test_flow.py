@@ -39,9 +39,9 @@ def _steady(drag, dt, strain, rate=0.01, record_every=10):
 
 
 @functools.cache
-def _steady_run(drag, dt, strain):
+def _steady_run(drag, dt, strain, rate=0.01):
   scene, R = _foam()
-  return flow.run(scene, _steady(drag, dt, strain), R)
+  return flow.run(scene, _steady(drag, dt, strain, rate), R)
 
 
 @pytest.mark.parametrize('drag', ['mean_field', 'contact'])
@@ -63,9 +63,10 @@ def test_energy_balance_to_first_order_in_dt(drag):
 
 @pytest.mark.parametrize('drag', ['mean_field', 'contact'])
 def test_steady_state_power_is_dissipation(drag):
-  """At steady state (strain 1 to 2 of a steady shear) the mean power equals
-  the mean dissipation rate: the elastic energy only fluctuates."""
-  res = _steady_run(drag, 0.04, 2.)
+  """At steady state (strain 1 to 5 of a steady shear at rate 0.02) the mean
+  power equals the mean dissipation rate: the elastic energy only
+  fluctuates (by a few percent of the work over this window at 32 bubbles)."""
+  res = _steady_run(drag, 0.04, 5., 0.02)
   r = res.records
   late = r.strain >= 1.
   work = r.work[late][-1] - r.work[late][0]
@@ -77,7 +78,7 @@ def test_steady_state_power_is_dissipation(drag):
   assert abs(work - dissipated) < 0.05 * work
   assert abs(work - dissipated - change) < 5e-3 * work
   # the recorded power is V sigma_ab gammadot of the recorded stress
-  np.testing.assert_allclose(r.power, res.volume * r.shear_stress * 0.01, rtol=1e-12)
+  np.testing.assert_allclose(r.power, res.volume * r.shear_stress * 0.02, rtol=1e-12)
   summary = res.summary()
   steady = summary['steady_state']
   assert steady['error'] > 0 and steady['mean'] > 0
@@ -87,8 +88,8 @@ def test_contact_stress_is_jax_mds_stress_of_the_deformed_box():
   """The recorded contact stress is -jax_md.quantity.stress (Scene.stress)
   of the real state, at every record, remaps included."""
   scene, _ = _foam()
-  res = _steady_run('contact', 0.04, 2.)
-  runner = flow.flow_runner(scene, _steady('contact', 0.04, 2.))
+  res = _steady_run('contact', 0.04, 5., 0.02)
+  runner = flow.flow_runner(scene, _steady('contact', 0.04, 5., 0.02))
   # the last record's state: real positions in the deformed cell
   tilt = float(res.records.tilt[-1])
   P = np.asarray(runner._P_of(tilt))
@@ -206,9 +207,9 @@ def _pair_scene(name):
 @pytest.mark.parametrize('name', ['durian', 'morse_witten'])
 @pytest.mark.parametrize('drag', ['mean_field', 'contact'])
 def test_two_bubbles_sheared_past_each_other(name, drag):
-  """Two bubbles brought into contact by the shear, pushed apart and past
-  each other (strain 5, remapped cells), against solve_ivp: the error is
-  the Euler step's, first order (dt and dt / 2)."""
+  """Two bubbles brought into contact by the shear (mean field: pushed
+  apart and past each other) over strain 5 (remapped cells), against
+  solve_ivp: the error is the Euler step's, first order (dt and dt / 2)."""
   scene = _pair_scene(name)
   errors = []
   for dt in (0.02, 0.01):
@@ -216,7 +217,12 @@ def test_two_bubbles_sheared_past_each_other(name, drag):
                                  dt=dt, record_every=int(round(0.5 / dt)), chunk=500)
     res = flow.run(scene, settings)
     assert res.completed and res.result.stop_reason is None
-    assert res.records.made[-1] == 1 and res.records.broken[-1] == 1
+    # the mean-field pair touches, turns and parts; under contact drag the
+    # touching pair has no relative motion but its repulsion along the line
+    # of centres (the flow acts on it only through other contacts): it
+    # relaxes towards touching and moves with the mean flow
+    assert res.records.made[-1] == 1
+    assert res.records.broken[-1] == (1 if drag == 'mean_field' else 0)
     # real positions in the deformed cells of the records
     frames = _frames_of(scene, settings)
     reference = _pair_reference(name, drag, res.records.time)
@@ -242,36 +248,51 @@ def _frames_of(scene, settings):
 
 # -- Lees-Edwards ---------------------------------------------------------------
 
-def test_lees_edwards_crossing_is_continuous_and_remaps_change_nothing():
-  """A pair colliding across the sheared boundary (one bubble crosses it)
-  evolves exactly as the same pair in the middle of the cell: the same
-  contact throughout, the same stress, energy and relative motion at every
-  record through two remaps; a remap itself changes neither the stress nor
-  the energy."""
-  name, drag = 'durian', 'contact'
-  scene = _pair_scene(name)
+@pytest.mark.parametrize('drag', ['mean_field', 'contact'])
+def test_lees_edwards_boundary_is_seamless(drag):
+  """A pair colliding across the sheared boundary evolves exactly as the
+  same pair in the middle of the cell: the same contact throughout, the
+  same stress and energy at every record through two remaps. Mean field:
+  the collision pushes the upper bubble through y = L (it crosses the
+  boundary); contact drag: the pair touches through the boundary, its
+  relative velocity taken through the sheared image."""
+  scene = _pair_scene('durian')
   settings = flow.FlowSettings(mode='steady', rate=PAIR_RATE, strain=2.5, drag=drag, dt=0.02,
                                record_every=5)
   middle = flow.run(scene, settings)
-  # the upper bubble just below y = L: the collision pushes it through
-  across_start = PAIR_START + np.array([0., PAIR_BOX - 0.05 - PAIR_START[1, 1], 0.])
+  # mean field: the upper bubble just below y = L; contact: just above (wrapped)
+  top = PAIR_BOX - 0.05 if drag == 'mean_field' else PAIR_BOX + 0.05
+  across_start = (PAIR_START + np.array([0., top - PAIR_START[1, 1], 0.])) % PAIR_BOX
   across = flow.run(scene, settings, across_start)
   assert across.completed and middle.completed
-  crossed = _frames_of_start(scene, settings, across_start)[:, 1, 1]
-  assert crossed.max() > PAIR_BOX - 0.1 and crossed.min() < 0.5  # bubble 1 went through y = L
+  y = _frames_of_start(scene, settings, across_start)[:, 1, 1]
+  if drag == 'mean_field':
+    assert y[0] > PAIR_BOX - 0.1 and y.min() < 0.5  # bubble 1 went through y = L
+  else:
+    assert np.all(y < 0.5)  # bubble 1 stays above y = 0, bubble 0 below y = L
   for key in ('shear_stress', 'energy', 'contacts', 'made', 'broken'):
     np.testing.assert_allclose(getattr(across.records, key), getattr(middle.records, key),
                                atol=1e-12)
-  assert np.all(middle.records.contacts[1:-1].max() == 1)
+  assert middle.records.contacts.max() == 1 and middle.records.made[-1] == 1
   assert np.sum(np.diff(middle.records.tilt) < 0) == 2  # two remaps
-  # a remap alone
+
+
+def test_a_remap_changes_nothing():
+  """The Lees-Edwards remap (tilt 0.5 + 1e-3 -> -0.5 + 1e-3) moves the
+  reference positions and leaves forces, energy and stress as they were."""
+  scene = _pair_scene('durian')
+  settings = flow.FlowSettings(mode='steady', rate=PAIR_RATE, strain=2.5, drag='contact',
+                               dt=0.02, record_every=5)
   runner = flow.flow_runner(scene, settings)
-  R = jnp.asarray(across_start)
+  # a pair touching through the boundary y = L (real separation (0.9, 0.7, 0))
+  R = jnp.asarray([[4., 7.6, 4.], [4.55, 0.3, 4.]])
   state = runner.interaction.init(R)
   before = runner._evaluate(R, 0.5 + 1e-3, state, None, {})
   R2, tilt2 = runner._remap(R, 0.5 + 1e-3)
   assert float(tilt2) == pytest.approx(-0.5 + 1e-3)
+  assert not np.allclose(np.asarray(R2), np.asarray(R))
   after = runner._evaluate(R2, tilt2, state, None, {})
+  assert float(before[2]) > 0  # in contact
   np.testing.assert_allclose(after[2], before[2], rtol=1e-13)
   np.testing.assert_allclose(after[3], before[3], atol=1e-14)
   np.testing.assert_allclose(after[0], before[0], atol=1e-14)
@@ -286,23 +307,41 @@ def _frames_of_start(scene, settings, start):
 
 # -- oscillatory shear ----------------------------------------------------------
 
+@functools.cache
+def _hcp():
+  """A relaxed hcp Durian crystal of 36 bubbles (triclinic cell): its
+  bubbles are not centres of inversion, so a shear relaxes non-affinely,
+  and its slowest relaxation rate is 0.46 / tau (Hessian eigenvalue / b)."""
+  R, radii, box = bubbles.to_arrays(structures.hcp_crystal(0.22, (3, 3, 2)))
+  scene = Scene(R, radii, box, Durian())
+  result = scene.equilibrate(force_tol=1e-12)
+  assert result.converged
+  return scene, np.asarray(result.position)
+
+
 def test_slow_small_oscillation_recovers_the_static_modulus():
-  """gamma0 = 1e-4 at omega = 2e-3 (far below the foam's relaxation rates):
-  G' is the quasi-static simple-shear modulus of the relaxed state, C66 of
-  mechanics.moduli plus the pre-stress term (3 sigma_yy - sigma_xx) / 4
-  (rheology.simple_shear_modulus), and G'' is small and of order omega."""
-  scene, R = _foam()
+  """gamma0 = 1e-4 at omega = 0.01 and 0.005 (50-100 times below the
+  slowest relaxation rate), 1 cycle after a quarter: G' is the quasi-static
+  simple-shear modulus of the relaxed state (C66 of mechanics.moduli plus
+  the pre-stress term, rheology.simple_shear_modulus), and G'' -> 0 in
+  proportion to omega (the first order of the relaxation's lag)."""
+  scene, R = _hcp()
   m = mechanics.moduli(scene, R)
-  stress = -scene.stress(R)
-  static = rheology.simple_shear_modulus(m.voigt, stress, 'xy')
-  settings = flow.FlowSettings(mode='oscillatory', amplitude=1e-4, frequency=2e-3, cycles=2.,
-                               record_every=20, chunk=2000)
-  res = flow.run(scene, settings, R)
-  assert res.completed
-  moduli = res.summary()['moduli']
-  print('G\'', moduli['storage'], 'G\'\'', moduli['loss'], 'static', static, 'C66', m.voigt[5, 5])
-  assert moduli['storage'] == pytest.approx(static, rel=1e-2)
-  assert abs(moduli['loss']) < 0.05 * static
+  static = rheology.simple_shear_modulus(m.voigt, -scene.stress(R), 'xy')
+  moduli = []
+  for omega in (0.01, 0.005):
+    settings = flow.FlowSettings(mode='oscillatory', amplitude=1e-4, frequency=omega,
+                                 cycles=1.25, dt=0.4, record_every=10, chunk=2000)
+    res = flow.run(scene, settings, R)
+    assert res.completed
+    r = res.records
+    moduli.append(rheology.oscillatory_moduli(r.time, r.shear_stress, omega, 1e-4,
+                                              transient_cycles=0.25))
+  print("G'", [g.storage for g in moduli], "G''", [g.loss for g in moduli], 'static', static,
+        'C66', m.voigt[5, 5])
+  assert moduli[1].storage == pytest.approx(static, rel=1e-3)
+  assert 0 < moduli[1].loss < 0.05 * static
+  assert 1.8 < moduli[0].loss / moduli[1].loss < 2.2
 
 
 def test_simple_shear_modulus_is_the_quasistatic_slope():
