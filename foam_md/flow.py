@@ -81,6 +81,7 @@ from jax.scipy.sparse import linalg as jsp_linalg
 from jax_md import dataclasses, simulate
 from msgspec import Meta
 
+from foam_md import rheology
 from foam_md.deform import AXES, Deformable, check_box_width
 from foam_md.equilibrate import ChunkRunner, Result
 from foam_md.errors import FoamInputError
@@ -654,7 +655,6 @@ class FlowResult:
     balance and the rheology of the mode (steady: the steady-state stress
     with its error bar; oscillatory: G' and G''; relaxation: the stress at
     the start and the end)."""
-    from foam_md import rheology
     r, s = self.records, self.settings
     out = {'settings': s.to_dict(), 'completed': self.completed,
            'stop_reason': self.result.stop_reason, 'steps': int(self.result.steps),
@@ -739,3 +739,45 @@ def run(scene, settings: FlowSettings, positions=None, observers: Sequence = (),
   records = jax.tree_util.tree_map(lambda *x: np.stack(x), *[f.record for f in kept])
   return FlowResult(settings, records, np.array([f.step for f in kept]), kept[-1].position,
                     np.asarray(records.cell[-1]), result, scene.space.volume)
+
+
+class FlowCurve:
+  """A flow curve: steady shear at each rate from one relaxed state.
+
+  Attributes:
+    rates: ``[k]`` shear rates (1 / tau); stress, error: ``[k]`` steady-state
+      shear stress and its error bar (:func:`foam_md.rheology.steady_state`);
+    results: the :class:`FlowResult` of each rate; fit: the
+      :class:`~foam_md.rheology.HerschelBulkley` fit (None with fewer than
+      3 rates or a failed fit, ``fit_error`` then says why).
+  """
+
+  def __init__(self, rates, results):
+    self.rates, self.results = np.asarray(rates, float), results
+    steady = [rheology.steady_state(r.records.time, r.records.shear_stress) for r in results]
+    self.stress = np.array([s.mean for s in steady])
+    self.error = np.array([s.error for s in steady])
+    self.fit, self.fit_error = None, None
+    try:
+      self.fit = rheology.herschel_bulkley(self.rates, self.stress, self.error)
+    except (FoamInputError, RuntimeError, ValueError) as error:
+      self.fit_error = str(error)
+
+  def to_json(self) -> dict:
+    """``results.json["flow"]["curve"]``."""
+    return {'rates': self.rates.tolist(), 'stress': self.stress.tolist(),
+            'error': self.error.tolist(),
+            'herschel_bulkley': None if self.fit is None else self.fit.to_json(),
+            'fit_error': self.fit_error}
+
+
+def flow_curve(scene, settings: FlowSettings, rates: Sequence[float], positions=None,
+               **run_kwargs) -> FlowCurve:
+  """Steady shear of ``scene`` from ``positions`` at each of ``rates`` (the
+  rest of ``settings``, mode ``steady``, per rate), on one compiled program;
+  ``run_kwargs`` go to :func:`run`. Returns the :class:`FlowCurve`."""
+  if settings.mode != 'steady':
+    raise FoamInputError(f'flow.mode: a flow curve is of steady shears, got "{settings.mode}"')
+  results = [run(scene, settings.replace(rate=float(rate)), positions, **run_kwargs)
+             for rate in rates]
+  return FlowCurve(rates, results)
