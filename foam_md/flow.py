@@ -37,8 +37,10 @@ frame, ``dR_ref = P^-1 (w dt + sqrt(2 kT dt / b) xi)``: the move is
 ``jax_md.simulate.brownian``'s (its force is the drag law's ``b w``, its
 shift maps the real displacement into the reference frame). Its force
 evaluation is not brownian's: the Morse-Witten energy carries its contact
-forces from step to step (each solve warm-started from the last one's,
-:mod:`foam_md.interaction`), and one pass gives the forces and the stress.
+forces from step to step (each solve warm-started from the last one's and
+stopped at ``model.step_tol`` times the last largest net force, as in the
+minimisers, :mod:`foam_md.interaction`), and one pass gives the forces and
+the stress.
 The step after the move evaluates, at the new positions, the forces, the
 contact stress (``(1/V) dU/de`` of the box deformed by ``(I + e) P``: the
 negative of ``jax_md.quantity.stress``, exact for Morse-Witten), the
@@ -122,7 +124,8 @@ class FlowSettings(Params, kw_only=True):
     kT: thermal energy (gamma R0^2), mean-field drag only.
     strain: total strain of a steady run; cycles: periods of an
       oscillatory run; duration: run time (tau), any mode (relaxation: required).
-    dt: fixed time step (tau); None: adaptive, ``courant`` times the bound.
+    dt: fixed time step (tau); None: adaptive, ``courant`` times the bound
+      (estimated before every chunk; a fixed step's at the start).
     courant: adaptive step as a fraction of the stability bound.
     record_every: steps between records.
     seed: of the thermal noise.
@@ -146,7 +149,7 @@ class FlowSettings(Params, kw_only=True):
   record_every: Annotated[int, Meta(gt=0)] = 100
   seed: int = 0
   chunk: Annotated[int, Meta(gt=0)] = 1000
-  cg_tol: Annotated[float, Meta(gt=0)] = 1e-10
+  cg_tol: Annotated[float, Meta(gt=0)] = 1e-8
   cg_maxiter: Annotated[int, Meta(gt=0)] = 2000
   where = 'flow'
 
@@ -385,13 +388,17 @@ class FlowRunner(ChunkRunner):
                                           'seed')}
       return flow, kwargs
 
-    def evaluate(R, tilt, energy_state, neighbor, kw):
-      """``(F [n, 3] real, energy state, U, contact stress [3, 3])`` in one pass."""
+    def evaluate(R, tilt, energy_state, neighbor, kw, force_scale=0.):
+      """``(F [n, 3] real, energy state, U, contact stress [3, 3])`` in one
+      pass; ``force_scale``: the last largest net force, which a stateful
+      energy's solve may follow (Morse-Witten: to ``model.step_tol`` times
+      it, as in the minimisers; 0: to its full tolerance)."""
       P = P_of(tilt)
 
       def energy(R, e):
         return interaction.apply(R, energy_state, neighbor,
-                                 perturbation=(jnp.eye(3, dtype=R.dtype) + e) @ P, **kw)
+                                 perturbation=(jnp.eye(3, dtype=R.dtype) + e) @ P,
+                                 force_scale=force_scale, **kw)
       (U, state), (gR, ge) = jax.value_and_grad(energy, argnums=(0, 1), has_aux=True)(
           R, jnp.zeros((3, 3), R.dtype))
       return -gR @ jnp.linalg.inv(P), state, U, ge / volume
@@ -479,7 +486,9 @@ class FlowRunner(ChunkRunner):
       first = state.dynamics.set(rng=jax.random.PRNGKey(flow['seed']))
       dynamics = jax.tree_util.tree_map(lambda a, b: jnp.where(started, a, b), first, moved)
       R, tilt = remap(dynamics.position, jnp.where(started, strain1, state.tilt + dgamma))
-      F, energy_state, U, contact_stress = evaluate(R, tilt, state.energy_state, neighbor, kw)
+      scale = jnp.where(started, 0., jnp.max(jnp.linalg.norm(state.force, axis=1)))
+      F, energy_state, U, contact_stress = evaluate(R, tilt, state.energy_state, neighbor, kw,
+                                                    scale)
       report = contacts_fn(R, energy_state, neighbor, perturbation=P_of(tilt), **kw)
       w, viscous, D = velocities(F, report, gammadot1, flow['b'])
       keys = pair_keys(report)
@@ -546,8 +555,12 @@ class FlowRunner(ChunkRunner):
     return jnp.where(rate > 0, 2. / rate, jnp.inf)
 
   def _prepare(self, state, neighbor, kw):
-    bound = float(self._bound(state, neighbor, kw))
+    """The time step of the next chunk: fixed, or adaptive from the bound
+    at its start (a fixed step's bound is that of the run's start)."""
     s = self.settings_run
+    if s.dt is not None and bool(jnp.isfinite(state.dt_bound)):
+      return state
+    bound = float(self._bound(state, neighbor, kw))
     if s.dt is not None:
       dt = s.dt
     else:

@@ -8,11 +8,11 @@ For each model and size: a relaxed random periodic packing (liquid fraction
 0.2, polydispersity 0.1), then the wall time per step (best of 3 runs of
 ``--steps`` steps after a first, compiling run) of FIRE (``Scene.equilibrate``
 with a force tolerance it never reaches) and of a steady shear at rate 1e-3
-with each drag law (fixed dt = 0.05), all in this process; the ratio is the
-flow step over the FIRE step. The last column estimates the wall time of a
-10-rate flow curve of strain 2 per rate at that size from the mean-field step
-(dt = 0.05: 1e-3 strain per step at the fastest rate 0.02; slower rates at the
-adaptive step's strain cap). Float64.
+with each drag law (fixed dt: half the stability bound of the start, the
+``dt`` column), all in this process; the ratio is the flow step over the
+FIRE step. The last column estimates the wall time of a 10-rate flow curve
+of strain 2 per rate (rates 0.02 / 2^k) at that size from the mean-field
+step, at most 1e-3 strain per step. Float64.
 """
 import argparse
 import time
@@ -56,7 +56,7 @@ def main():
   parser.add_argument('--models', nargs='+', default=['durian', 'morse_witten'])
   parser.add_argument('--steps', type=int, default=200)
   args = parser.parse_args()
-  dt, steps = 0.05, args.steps
+  steps = args.steps
   rows = []
   for name in args.models:
     for n in args.sizes:
@@ -64,18 +64,21 @@ def main():
       fire = best_of(lambda: scene.equilibrate(R, force_tol=1e-30, max_steps=steps,
                                                chunk=steps)) / steps
       times = {}
+      probe = flow.FlowSettings(mode='steady', rate=1e-3, duration=1.)
+      runner = flow.flow_runner(scene, probe)
+      dt = 0.5 * runner.start_bound(runner.reference(R), probe.traced())
       for drag in ('mean_field', 'contact'):
         settings = flow.FlowSettings(mode='steady', rate=1e-3, duration=steps * dt, dt=dt,
                                      drag=drag, record_every=steps, chunk=steps)
         times[drag] = best_of(lambda: flow.run(scene, settings, R)) / steps
       # 10 rates, strain 2 each: rates 0.02 / 2^k, steps of 1e-3 strain at most
       curve_steps = sum(2. / min(1e-3, 0.02 / 2 ** k * dt) for k in range(10))
-      rows.append((name, n, scene.uses_neighbor_list, fire, times['mean_field'],
+      rows.append((name, n, scene.uses_neighbor_list, dt, fire, times['mean_field'],
                    times['contact'], curve_steps * times['mean_field'] / 60.))
-  print(f'{"model":<13} {"N":>6} {"list":>5} {"FIRE ms":>9} {"mean-field ms":>14} {"ratio":>6} '
+  print(f'{"model":<13} {"N":>6} {"list":>5} {"dt":>7} {"FIRE ms":>9} {"mean-field ms":>14} {"ratio":>6} '
         f'{"contact ms":>11} {"ratio":>6} {"10-rate curve min":>18}')
-  for name, n, nl, fire, mf, cd, curve in rows:
-    print(f'{name:<13} {n:>6} {str(nl):>5} {1e3 * fire:>9.3f} {1e3 * mf:>14.3f} {mf / fire:>6.2f} '
+  for name, n, nl, dt, fire, mf, cd, curve in rows:
+    print(f'{name:<13} {n:>6} {str(nl):>5} {dt:>7.4f} {1e3 * fire:>9.3f} {1e3 * mf:>14.3f} {mf / fire:>6.2f} '
           f'{1e3 * cd:>11.3f} {cd / fire:>6.2f} {curve:>18.1f}')
 
 

@@ -61,6 +61,40 @@ def test_energy_balance_to_first_order_in_dt(drag):
   assert 1.8 < ratio < 2.2
 
 
+def test_morse_witten_energy_balance_to_first_order_in_dt():
+  """The balance of a Morse-Witten hcp crystal (36 bubbles, every contact
+  solved at every step, warm-started) under an oscillatory shear of
+  amplitude 0.05, a quarter cycle: first order in dt."""
+  scene, R = _hcp('morse_witten')
+  residuals = []
+  for dt in (0.04, 0.02):
+    settings = flow.FlowSettings(mode='oscillatory', amplitude=0.05, frequency=0.05,
+                                 cycles=0.25, dt=dt, record_every=50, chunk=1000)
+    res = flow.run(scene, settings, R)
+    assert res.completed and res.result.stop_reason is None
+    balance = res.energy_balance()
+    residuals.append(balance['residual'])
+    assert abs(balance['residual']) < 5e-3 * balance['work']
+  print('morse_witten residuals', residuals, 'work', balance['work'])
+  assert 1.8 < residuals[0] / residuals[1] < 2.2
+
+
+def test_neighbor_lists_flow_as_all_pairs():
+  """A steady shear through a remap of a 64-bubble foam on a neighbour list
+  (reference box shrunk so that no tilt shortens a distance, lists rebuilt
+  on the host) records what the all-pairs scene records."""
+  R, radii, box = bubbles.to_arrays(structures.random_packing(64, 0.25, 0.05, seed=4))
+  R = Scene(R, radii, box, Durian()).equilibrate(force_tol=1e-10).position
+  settings = flow.FlowSettings(mode='steady', rate=0.02, strain=0.7, dt=0.05, record_every=20)
+  runs = [flow.run(Scene(R, radii, box, Durian(), neighbor_list=nl), settings, R)
+          for nl in (False, True)]
+  assert runs[1].result.rebuilds > 0
+  for key in ('shear_stress', 'energy', 'work', 'dissipated', 'contacts', 'made', 'broken'):
+    np.testing.assert_allclose(getattr(runs[1].records, key), getattr(runs[0].records, key),
+                               rtol=1e-9, atol=1e-12)
+  np.testing.assert_allclose(runs[1].positions, runs[0].positions, atol=1e-9)
+
+
 @pytest.mark.parametrize('drag', ['mean_field', 'contact'])
 def test_steady_state_power_is_dissipation(drag):
   """At steady state (strain 1 to 5 of a steady shear at rate 0.02) the mean
@@ -308,12 +342,12 @@ def _frames_of_start(scene, settings, start):
 # -- oscillatory shear ----------------------------------------------------------
 
 @functools.cache
-def _hcp():
-  """A relaxed hcp Durian crystal of 36 bubbles (triclinic cell): its
-  bubbles are not centres of inversion, so a shear relaxes non-affinely,
-  and its slowest relaxation rate is 0.46 / tau (Hessian eigenvalue / b)."""
+def _hcp(name='durian'):
+  """A relaxed hcp crystal of 36 bubbles (triclinic cell): its bubbles are
+  not centres of inversion, so a shear relaxes non-affinely; Durian's
+  slowest relaxation rate is 0.46 / tau (Hessian eigenvalue / b)."""
   R, radii, box = bubbles.to_arrays(structures.hcp_crystal(0.22, (3, 3, 2)))
-  scene = Scene(R, radii, box, Durian())
+  scene = Scene(R, radii, box, MODELS[name])
   result = scene.equilibrate(force_tol=1e-12)
   assert result.converged
   return scene, np.asarray(result.position)
