@@ -674,19 +674,27 @@ class FlowResult:
            'time': float(r.time[-1]), 'strain': float(r.strain[-1]), 'records': int(len(r.time)),
            'dt': {'min': float(np.min(r.dt[1:])) if len(r.dt) > 1 else None,
                   'max': float(np.max(r.dt[1:])) if len(r.dt) > 1 else None,
-                  'smallest_bound': float(np.min(r.dt_bound[1:], initial=np.inf))},
+                  'smallest_bound': _finite(np.min(r.dt_bound[1:], initial=np.inf))},
            'contacts': {'final': int(r.contacts[-1]), 'made': int(r.made[-1]),
                         'broken': int(r.broken[-1])},
            'energy_balance': self.energy_balance()}
-    if s.mode == 'steady':
-      out['steady_state'] = rheology.steady_state(r.time, r.shear_stress).to_json()
-    elif s.mode == 'oscillatory':
-      out['moduli'] = rheology.oscillatory_moduli(r.time, r.shear_stress, s.frequency,
-                                                  s.amplitude).to_json()
-    else:
+    if s.mode == 'relaxation':
       out['relaxation'] = {'stress_start': float(r.shear_stress[0]),
                            'stress_end': float(r.shear_stress[-1])}
+      return out
+    key = 'steady_state' if s.mode == 'steady' else 'moduli'
+    try:
+      out[key] = (rheology.steady_state(r.time, r.shear_stress) if s.mode == 'steady' else
+                  rheology.oscillatory_moduli(r.time, r.shear_stress, s.frequency,
+                                              s.amplitude)).to_json()
+    except FoamInputError as error:  # a run too short (or stopped early) to say
+      out[key], out[f'{key}_error'] = None, str(error)
     return out
+
+
+def _finite(x) -> Optional[float]:
+  # JSON has no infinity: a bound no contact set is None
+  return float(x) if np.isfinite(x) else None
 
 
 COLUMNS = ('step', 'time', 'strain', 'tilt', 'shear_stress',

@@ -118,6 +118,26 @@ def test_steady_state_power_is_dissipation(drag):
   assert steady['error'] > 0 and steady['mean'] > 0
 
 
+def test_flow_csv_and_summary(tmp_path):
+  """flow.csv holds the columns of flow.COLUMNS, one row per record, the
+  numbers as recorded; the summary is plain JSON (no NaN or infinity)."""
+  import csv
+  import json
+  res = _steady_run('mean_field', 0.04, 0.1)
+  res.write_csv(tmp_path / 'flow.csv')
+  with open(tmp_path / 'flow.csv') as f:
+    rows = list(csv.reader(f))
+  assert tuple(rows[0]) == flow.COLUMNS and len(rows) == len(res.records.time) + 1
+  table = res.table()
+  for k, name in enumerate(rows[0]):
+    np.testing.assert_array_equal([float(row[k]) for row in rows[1:]], table[name])
+  np.testing.assert_array_equal(table['stress_xy'], 0.5 * (res.records.stress[:, 0, 1]
+                                                           + res.records.stress[:, 1, 0]))
+  summary = json.loads(json.dumps(res.summary(), allow_nan=False))
+  assert summary['completed'] and summary['steps'] == 250 and summary['records'] == 26
+  assert summary['steady_state']['samples'] > 0
+
+
 def test_contact_stress_is_jax_mds_stress_of_the_deformed_box():
   """The recorded contact stress is -jax_md.quantity.stress (Scene.stress)
   of the real state, at every record, remaps included."""
