@@ -70,7 +70,6 @@ energy, Morse-Witten's through its implicit solve; ``M``: the mobility of
 the drag law, ``1/b``, or the contact-drag solve), estimated by power
 iteration; a fixed ``dt`` above it at the start is refused.
 """
-import csv
 import math
 import weakref
 from typing import Annotated, Literal, Optional, Sequence
@@ -84,7 +83,8 @@ from jax_md import dataclasses, simulate
 from msgspec import Meta
 
 from foam_md import rheology
-from foam_md.deform import AXES, Deformable, check_box_width
+from foam_md.cell import Cell
+from foam_md.deform import AXES, Deformable
 from foam_md.equilibrate import ChunkRunner, Result
 from foam_md.errors import FoamInputError
 from foam_md.observers import Observer
@@ -312,7 +312,8 @@ def check_scene(scene, settings: FlowSettings) -> None:
     raise FoamInputError(f'{where}: a steady shear remaps its cell (Lees-Edwards) and needs an '
                          'orthorhombic box')
   for tilt in largest_tilts(box, settings):
-    check_box_width(box @ shear_gradient(settings, tilt).T, scene.cutoff, 'flow.plane')
+    Cell(box @ shear_gradient(settings, tilt).T, 'flow.plane').check_width(scene.cutoff,
+                                                                         'flow.plane')
 
 
 def half_tilt(box, settings: FlowSettings) -> float:
@@ -629,7 +630,8 @@ class FlowResult:
     return bool(self.result.converged)
 
   def table(self) -> dict:
-    """The columns of ``flow.csv``, name -> ``[m]`` array (see :data:`COLUMNS`)."""
+    """The columns of ``flow.csv`` (:func:`foam_md.io.tables.write_flow`),
+    name -> ``[m]`` array (see :data:`COLUMNS`)."""
     r = self.records
     columns = {'step': self.steps, 'time': r.time, 'strain': r.strain, 'tilt': r.tilt,
                'shear_stress': r.shear_stress}
@@ -643,16 +645,6 @@ class FlowResult:
                     'contacts_made': r.made, 'contacts_broken': r.broken, 'dt': r.dt,
                     'dt_bound': r.dt_bound})
     return columns
-
-  def write_csv(self, path) -> None:
-    """``flow.csv``: one row per record, the columns of :meth:`table`."""
-    table = self.table()
-    with open(path, 'w', newline='') as f:
-      writer = csv.writer(f)
-      writer.writerow(list(table))
-      for row in zip(*table.values()):
-        writer.writerow([repr(float(x)) if np.issubdtype(np.asarray(x).dtype, np.floating)
-                         else int(x) for x in row])
 
   def energy_balance(self) -> dict:
     """``{'energy_change', 'work', 'dissipated', 'residual'}`` over the

@@ -124,7 +124,8 @@ def test_flow_csv_and_summary(tmp_path):
   import csv
   import json
   res = _steady_run('mean_field', 0.04, 0.1)
-  res.write_csv(tmp_path / 'flow.csv')
+  from foam_md.io import tables
+  tables.write_flow(tmp_path / 'flow.csv', [res.table()])
   with open(tmp_path / 'flow.csv') as f:
     rows = list(csv.reader(f))
   assert tuple(rows[0]) == flow.COLUMNS and len(rows) == len(res.records.time) + 1

@@ -45,7 +45,8 @@ def _run(args):
     t = results['timings']
     print(f'wrote {out}/results.json, history.csv'
           f'{", " + cfg.output.trajectory_file if cfg.output.trajectory_file else ""}'
-          f'{", sweep.csv" if "sweep" in results else ""} '
+          f'{", sweep.csv" if "sweep" in results else ""}'
+          f'{", flow.csv" if "flow" in results else ""} '
           f'({t["total_in_run"]:.2f} s in the run, {time.perf_counter() - args.t0:.2f} s in all)')
   return exit_status(cfg, results)
 
@@ -53,10 +54,11 @@ def _run(args):
 def exit_status(cfg, results: dict) -> int:
   """0 when the run did what was asked (converged, or evaluated with
   ``max_steps = 0``) and every state is valid; 128 + the signal number when
-  a signal stopped it; 1 otherwise."""
+  a signal stopped it; 1 otherwise (a flow that did not run to its end:
+  it left the model's range, or a relaxation before it)."""
   if results.get('interrupted'):
     return 128 + signal.Signals[results['signal']].value
-  done = results['converged'] or cfg.equilibrate.max_steps == 0
+  done = results['converged'] or (cfg.equilibrate.max_steps == 0 and cfg.flow is None)
   return 0 if done and results['valid'] else 1
 
 

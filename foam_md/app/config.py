@@ -6,7 +6,8 @@ tagged by ``name``), ``[structure]`` (one struct per ``kind``),
 ``[[external]]`` (:class:`~foam_md.external.HarmonicCage`,
 :class:`~foam_md.walls.Wall`, :class:`~foam_md.external.Gravity`, tagged by
 ``kind``), ``[equilibrate]``, ``[sweep]``, ``[output]``, ``[deform]`` and
-``[analysis]``; the README lists
+``[analysis]``, and ``[flow]`` (:class:`foam_md.flow.FlowSettings`: a run
+in time under an imposed shear instead of a minimisation); the README lists
 every key. Each default and range is written once, in a struct field;
 msgspec checks them when a file is decoded, and the tables below apply the
 same checks when they are built in Python. Rules that join several keys sit
@@ -29,6 +30,7 @@ import numpy as np
 from msgspec import Meta
 
 from foam_md import barostat, bubbles, deform, scene, structures
+from foam_md.flow import FlowSettings
 
 from foam_md.app import limits
 from foam_md.cell import Cell
@@ -312,17 +314,23 @@ Seed = Annotated[int, Meta(ge=0)]
 
 class Sweep(Params, kw_only=True):
   """One run per value of ``r0`` (the harmonic cage's; one compilation for
-  all), of ``liquid_fraction`` or of ``seed`` (a random packing's);
+  all), of ``liquid_fraction`` or of ``seed`` (a random packing's), or of
+  a ``[flow]``'s ``rate`` (steady: a flow curve) or ``frequency``
+  (oscillatory: G' and G'' against omega; one compilation for all);
   ``batch`` runs all ``r0`` points at once as one vmapped chunk. A single
   number is a sweep of one point."""
   r0: Union[NonNegative, Annotated[list[NonNegative], Meta(min_length=1)], None] = None
   liquid_fraction: Union[Fraction, Annotated[list[Fraction], Meta(min_length=1)], None] = None
   seed: Union[Seed, Annotated[list[Seed], Meta(min_length=1)], None] = None
+  rate: Union[Positive, Annotated[list[Positive], Meta(min_length=1)], None] = None
+  frequency: Union[Positive, Annotated[list[Positive], Meta(min_length=1)], None] = None
   batch: bool = False
   where = 'sweep'
-  # the swept keys; those of the [structure] table build a structure per point
-  PARAMETERS = ('r0', 'liquid_fraction', 'seed')
+  # the swept keys; those of the [structure] table build a structure per
+  # point, those of the [flow] table (FLOW_PARAMETERS) a flow per point
+  PARAMETERS = ('r0', 'liquid_fraction', 'seed', 'rate', 'frequency')
   STRUCTURE_PARAMETERS = ('liquid_fraction', 'seed')
+  FLOW_PARAMETERS = {'rate': 'steady', 'frequency': 'oscillatory'}
 
   def __post_init__(self):
     for name in self.PARAMETERS:
@@ -427,6 +435,7 @@ class Config(Params, kw_only=True):
   output: Output = msgspec.field(default_factory=Output)
   deform: Deform = msgspec.field(default_factory=Deform)
   analysis: AnalysisOptions = msgspec.field(default_factory=AnalysisOptions)
+  flow: Optional[FlowSettings] = None
 
   def __post_init__(self):
     super().__post_init__()
@@ -451,10 +460,24 @@ class Config(Params, kw_only=True):
       raise FoamInputError('sweep.r0: needs an [[external]] of kind "harmonic_cage"')
     if sweep.seed is not None and not isinstance(s, Random):
       raise FoamInputError(f'sweep.seed: kind "{s.kind}" has no seed to vary (use kind = "random")')
+    for name, mode in Sweep.FLOW_PARAMETERS.items():
+      if getattr(sweep, name) is not None and (self.flow is None or self.flow.mode != mode):
+        raise FoamInputError(f'sweep.{name}: sweeps a [flow] table of mode = "{mode}"')
 
   def _check_modes(self) -> None:
-    """At most one run mode: a sweep, a strain path or a pressure."""
+    """At most one run mode: a sweep, a strain path, a pressure or a flow
+    (which a sweep of its own rate or frequency may vary)."""
     sweep, eq = self.sweep, self.equilibrate
+    if self.flow is not None:
+      if self.deform.mode is not None:
+        raise FoamInputError('flow: not with a deform.mode strain path (a flow deforms the box '
+                             'itself); remove one')
+      if eq.pressure is not None:
+        raise FoamInputError('flow: not with equilibrate.pressure (a flow keeps its volume); '
+                             'remove one')
+      if sweep.parameter is not None and sweep.parameter not in Sweep.FLOW_PARAMETERS:
+        raise FoamInputError(f'sweep.{sweep.parameter}: a flow sweeps only its own rate or '
+                             'frequency ([sweep] rate or frequency)')
     if self.deform.mode is not None and sweep.parameter is not None:
       raise FoamInputError('deform.mode: a strain path is a sweep of its own; remove [sweep]')
     if eq.pressure is not None and (sweep.parameter or self.deform.mode):
@@ -465,8 +488,10 @@ class Config(Params, kw_only=True):
   def _check_limits(self) -> None:
     """Magnitudes a run can represent, and a size that fits (:mod:`foam_md.app.limits`)."""
     s, data = self.structure, self.to_dict()
-    for table in ('model', 'structure', 'external', 'equilibrate', 'sweep', 'output', 'deform'):
-      limits.check_magnitudes(data[table], table, table)
+    for table in ('model', 'structure', 'external', 'equilibrate', 'sweep', 'output', 'deform',
+                  'flow'):
+      if data[table] is not None:
+        limits.check_magnitudes(data[table], table, table)
     radii = s.radii if isinstance(s.radii, list) else [s.radii]
     for n, r in enumerate(radii):
       if r < limits.LENGTH_MIN:

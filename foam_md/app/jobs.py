@@ -59,7 +59,7 @@ from typing import Callable, Iterator, Optional
 
 import numpy as np
 
-from foam_md import barostat, bubbles, deform, mechanics, precision
+from foam_md import barostat, bubbles, deform, flow, mechanics, precision
 from foam_md.app.config import Config, File, Random, Sweep
 from foam_md.app.limits import check_size
 from foam_md.cell import Cell
@@ -435,3 +435,120 @@ class StrainPath(_Points):
   def _table(self, path, rows):
     tables.write_path(path, rows)
 
+
+
+class FlowPoint(Point):
+  """The end state of a flow (:class:`foam_md.flow.FlowResult` ``outcome``):
+  real positions in the sheared cell the flow left, analysed on a scene of
+  that cell; how it was reached is the flow's (``converged``: the flow ran
+  to its end)."""
+
+  def __init__(self, scene: Scene, outcome: flow.FlowResult, keys: dict):
+    super().__init__(scene.replace(positions=outcome.positions, box=outcome.cell),
+                     outcome.result, keys, framed=True)
+    self.outcome = outcome
+
+  @property
+  def positions(self):
+    return self.outcome.positions
+
+  @property
+  def box(self):
+    return self.outcome.cell
+
+  @functools.cached_property
+  def analysis(self):
+    return self.scene.analyse(self.outcome.positions)
+
+  def result_keys(self):
+    r = self.outcome.result
+    return dict(converged=self.outcome.completed, steps=int(r.steps), max_force=r.max_force,
+                stop_reason=r.stop_reason, positions=np.asarray(self.outcome.positions).tolist())
+
+
+class Flow(_Points):
+  """A ``[flow]`` (:mod:`foam_md.flow`): the structure relaxed by
+  ``[equilibrate]`` as any run (``max_steps = 0``: flowed as built), then
+  sheared in time from there, its records streamed to the trajectory (each
+  frame in its sheared cell) and ``flow.csv``; ``results.json["flow"]`` the
+  flow's summary. A ``[sweep]`` of ``rate`` (``frequency``) flows from the
+  same relaxed state at each value, on one compiled program, and adds the
+  flow curve with its Herschel-Bulkley fit (G' and G'' against omega)."""
+  label = 'time'
+
+  @classmethod
+  def wanted(cls, cfg, dask):
+    return cfg.flow is not None
+
+  def check(self):
+    self.scene = self._scene(self.cfg)
+    self.label = self.cfg.sweep.parameter or 'time'
+    self.settings = [self.cfg.flow.replace(**{self.label: v}) for v in self.cfg.sweep.values] \
+        or [self.cfg.flow]
+    for settings in self.settings:
+      flow.check_scene(self.scene, settings)
+
+  def states(self, run):
+    start = self.scene.equilibrate(self._start(self.scene, run), self.cfg.equilibrate,
+                                   observers=run.observers)
+    self.start = minimiser_keys(start)
+    self.start.pop('positions')
+    self.outcomes = []
+    for index, settings in enumerate(self.settings):
+      if index > 0 and run.stopped():
+        return
+      outcome = flow.run(self.scene, settings, np.asarray(start.position),
+                         observers=self._frames(run))
+      self.outcomes.append(outcome)
+      value = float(outcome.records.time[-1]) if self.label == 'time' else getattr(
+          settings, self.label)
+      yield FlowPoint(self.scene, outcome, {self.label: value})
+
+  def _frames(self, run):
+    """``run.observers`` and one that streams the flow's records to the
+    trajectory, each in the cell it is in."""
+    if run.writer is None:
+      return list(run.observers)
+    template = self.scene.to_atoms()
+
+    def write(report):
+      for frame in report.frames:
+        atoms = template.copy()
+        atoms.set_cell(np.asarray(frame.record.cell))
+        run.writer.write(frame.step, frame.position, frame.force, frame.energy, atoms)
+    return [Observer(write), *run.observers]
+
+  def finish(self, run, points, rows):
+    swept = self.label != 'time'
+    results, history = super().finish(run, points, rows) if swept else Job.finish(
+        self, run, points, rows)
+    values = [getattr(o.settings, self.label) for o in self.outcomes] if swept else ()
+    tables.write_flow(run.out / 'flow.csv', [o.table() for o in self.outcomes],
+                      self.label if swept else None, values)
+    if not swept:
+      results['flow'] = {**self.outcomes[0].summary(), 'start': self.start}
+    else:
+      results['flow'] = {'start': self.start, 'points': [o.summary() for o in self.outcomes],
+                         **self._curve(values)}
+    results['converged'] = all(o.completed for o in self.outcomes)
+    return results, history
+
+  def _curve(self, values) -> dict:
+    """The sweep's ``curve`` (rates: :class:`foam_md.flow.FlowCurve`) or
+    ``moduli_curve`` (frequencies: G', G'' of each point)."""
+    if self.label == 'rate':
+      try:
+        return {'curve': flow.FlowCurve(values, self.outcomes).to_json()}
+      except FoamInputError as error:  # a point too short (or stopped) to have a steady state
+        return {'curve': None, 'curve_error': str(error)}
+    moduli = [o.summary().get('moduli') or {} for o in self.outcomes]
+    return {'moduli_curve': {'frequency': list(values),
+                             'storage': [m.get('storage') for m in moduli],
+                             'loss': [m.get('loss') for m in moduli]}}
+
+  def note(self, row):
+    o = self.outcomes[-1]
+    shear = float(o.records.shear_stress[-1])
+    return (f'; flow to time {float(o.records.time[-1]):.6g}, strain '
+            f'{float(o.records.strain[-1]):.6g}: shear stress {shear:.6g}'
+            + ('' if o.completed else f', stopped: {o.result.stop_reason}'))

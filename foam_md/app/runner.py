@@ -29,14 +29,14 @@ import numpy as np
 from foam_md import columnar, mechanics, order
 from foam_md.app import tasks
 from foam_md.app.config import Config
-from foam_md.app.jobs import Batch, Point, Pressure, Run, SerialSweep, Single, StrainPath
+from foam_md.app.jobs import Batch, Flow, Point, Pressure, Run, SerialSweep, Single, StrainPath
 from foam_md.errors import FoamInputError
 from foam_md.io import trajectory as trajectories
 from foam_md.io import tables
 from foam_md.observers import Observer
 
-# the modes, the first that wants a config runs it (a [flow] job goes first)
-JOBS = (StrainPath, Pressure, tasks.DaskSweep, Batch, SerialSweep, Single)
+# the modes, the first that wants a config runs it
+JOBS = (Flow, StrainPath, Pressure, tasks.DaskSweep, Batch, SerialSweep, Single)
 
 
 class Interrupt:
@@ -188,7 +188,7 @@ def _drive(job, run: Run, computes: list, timings: dict):
   """The one loop: each state the job yields gets the computes, its frame and
   its summary line; returns the job's ``(results, history)``."""
   t, points, rows = time.perf_counter(), [], []
-  evaluated = job.cfg.equilibrate.max_steps == 0
+  evaluated = job.cfg.equilibrate.max_steps == 0 and job.cfg.flow is None
   for point in job.states(run):
     timings.setdefault('first_run_with_compile', time.perf_counter() - t)
     row = point.row(computes)

@@ -1,6 +1,7 @@
 """The run directory and its tables: ``history.csv``
 (``step,max_force,mean_force,energy`` per step, energy only where logged),
-``sweep.csv`` (a sweep's points, a strain path's steps) and ``results.json``
+``sweep.csv`` (a sweep's points, a strain path's steps), ``flow.csv`` (a
+flow's records, :mod:`foam_md.flow`) and ``results.json``
 (written atomically), each writer next to its reader. Existing outputs are
 never replaced unless ``overwrite`` is set (:func:`prepare_run_dir`).
 """
@@ -17,8 +18,9 @@ from foam_md.errors import FoamInputError
 
 # what a run writes, and the plots `foam-md plot` adds (a rerun replaces them all)
 RUN_FILES = ('results.json', 'history.csv', 'trajectory.extxyz', 'trajectory.gsd', 'sweep.csv',
-             'convergence.png', 'structure.png', 'summary.png', 'order.png',
-             'stress_strain.png')
+             'flow.csv', 'convergence.png', 'structure.png', 'summary.png', 'order.png',
+             'stress_strain.png', 'flow_stress.png', 'flow_curve.png', 'flow_moduli.png',
+             'flow_velocity.png')
 
 def prepare_run_dir(path, overwrite=False, files=()) -> Path:
   """Create the run directory; refuse if it holds outputs (``RUN_FILES``
@@ -126,3 +128,35 @@ def write_path(path, points) -> None:
                     e['total'], e['contacts'], e['external'], p['pressure'], p['liquid_fraction'],
                     p['path_stress'], *('' if p[k] is None else p[k] for k in deform.REARRANGEMENT_KEYS),
                     *(np.ravel(stress) if stress is not None else [''] * 9)])
+
+
+def write_flow(path, tables, label=None, values=()) -> None:
+  """``flow.csv``: one row per record of each flow table (``name -> [m]``
+  columns, :meth:`foam_md.flow.FlowResult.table`); a sweep's tables one
+  after another, each row led by its swept ``label`` (``rate``) value."""
+  with open(path, 'w', newline='') as handle:
+    out = csv.writer(handle)
+    for index, table in enumerate(tables):
+      if index == 0:
+        out.writerow(([label] if label else []) + list(table))
+      lead = [repr(float(values[index]))] if label else []
+      for row in zip(*table.values()):
+        out.writerow(lead + [int(x) if np.issubdtype(np.asarray(x).dtype, np.integer)
+                             else repr(float(x)) for x in row])
+
+
+def read_flow(path) -> dict:
+  """The columns of a ``flow.csv`` (:func:`write_flow`) as float arrays ``[rows]``."""
+  path = Path(path)
+  with open(path, newline='') as stream:
+    reader = csv.reader(stream)
+    header = next(reader, None)
+    if not header or 'time' not in header or 'shear_stress' not in header:
+      raise FoamInputError(f'{path}: not a flow.csv (no time and shear_stress columns)')
+    try:
+      rows = [[float(x) for x in row] for row in reader]
+    except ValueError:
+      raise FoamInputError(f'{path}: not a number in a row') from None
+  if not rows:
+    raise FoamInputError(f'{path}: no rows')
+  return dict(zip(header, np.array(rows).T))
