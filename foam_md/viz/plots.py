@@ -1,7 +1,10 @@
 """Summary plots of a run: net-force convergence and the structure before and after.
 
 Like Figs 4.1/4.2 of the original study: the initial structure top left, the
-final one top right, the net force against step below. Drawn with
+final one top right, the net force against step below. A flow's run
+(``[flow]``, :mod:`foam_md.flow`) adds its stress against strain, its flow
+curve with the Herschel-Bulkley fit, G' and G'' against omega, and the
+non-affine bubble velocities of its last two frames. Drawn with
 matplotlib's Agg canvas, so no display is needed.
 """
 import csv
@@ -16,11 +19,12 @@ from matplotlib.patches import Circle, Patch
 
 from foam_md.errors import FoamInputError
 from foam_md.io.trajectory import find_trajectory
-from foam_md.io.tables import read_history
+from foam_md.io.tables import read_flow, read_history
 from foam_md.viz.render import FIXED_COLOUR, FREE_COLOUR, read_frame
 
 _HISTORY = 'history.csv'
 _SWEEP = 'sweep.csv'
+_FLOW = 'flow.csv'
 
 
 def plot_run(run_dir, out_dir=None, overwrite=False):
@@ -33,7 +37,11 @@ def plot_run(run_dir, out_dir=None, overwrite=False):
   stress_strain.png the sweep.csv of a strain path (``[deform] mode``),
   order.png the ``structure_order`` of results.json (q6 against q4 of each
   bubble by class, with the ideal lattices' values, and the coordination
-  histogram); plots whose data is missing are skipped.
+  histogram); a flow's flow_stress.png its flow.csv (:func:`draw_flow_stress`),
+  flow_curve.png and flow_moduli.png the ``curve`` and ``moduli_curve`` of
+  a swept flow's results.json (:func:`draw_flow_curve`, :func:`draw_moduli`),
+  flow_velocity.png its flow.csv and last two trajectory frames
+  (:func:`nonaffine_velocities`); plots whose data is missing are skipped.
 
   Args:
     run_dir: directory written by a simulation.
@@ -55,10 +63,20 @@ def plot_run(run_dir, out_dir=None, overwrite=False):
   if not (has_history or has_trajectory):
     raise FoamInputError(f'{run}: no {_HISTORY} or trajectory.extxyz (or .gsd) to plot')
   path = read_path(run / _SWEEP) if (run / _SWEEP).is_file() else None
+  flow_table = read_flow(run / _FLOW) if (run / _FLOW).is_file() else None
+  flow_results = _read_results(run).get('flow') if flow_table is not None else None
+  flow_results = flow_results or {}
+  curve, moduli = flow_results.get('curve'), flow_results.get('moduli_curve')
+  velocity = (flow_table is not None and has_trajectory
+              and len(read_trajectory_steps(trajectory)) > 1)
   names = [n for n, wanted in (('convergence.png', has_history), ('structure.png', has_trajectory),
                                ('summary.png', has_history and has_trajectory),
                                ('stress_strain.png', path is not None),
-                               ('order.png', structure_order is not None)) if wanted]
+                               ('order.png', structure_order is not None),
+                               ('flow_stress.png', flow_table is not None),
+                               ('flow_curve.png', curve is not None),
+                               ('flow_moduli.png', moduli is not None),
+                               ('flow_velocity.png', velocity)) if wanted]
   existing = [str(out / n) for n in names if (out / n).exists()]
   if existing and not overwrite:
     raise FoamInputError(f'{", ".join(existing)}: file exists; use --force '
@@ -81,6 +99,19 @@ def plot_run(run_dir, out_dir=None, overwrite=False):
     elif name == 'order.png':
       fig = _figure((10, 4.5))
       _draw_order(fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2), structure_order)
+    elif name == 'flow_stress.png':
+      fig = _figure((6.4, 4.2))
+      draw_flow_stress(fig.add_subplot(), flow_table, flow_results)
+    elif name == 'flow_curve.png':
+      fig = _figure((6.4, 4.2))
+      draw_flow_curve(fig.add_subplot(), curve)
+    elif name == 'flow_moduli.png':
+      fig = _figure((6.4, 4.2))
+      draw_moduli(fig.add_subplot(), moduli)
+    elif name == 'flow_velocity.png':
+      fig = _figure((6.4, 5.6))
+      draw_velocities(fig.add_subplot(), nonaffine_velocities(trajectory, flow_table,
+                                                              flow_results))
     else:
       fig = _figure((10, 9))
       grid = fig.add_gridspec(2, 2, height_ratios=(1.2, 1))
@@ -159,12 +190,18 @@ def _draw_structures(initial_ax, final_ax, frames):
                   loc='upper right')
 
 
+def _read_results(run) -> dict:
+  """A run's results.json ({} where it is missing or unreadable)."""
+  try:
+    found = json.loads((run / 'results.json').read_text())
+  except (OSError, ValueError):
+    return {}
+  return found if isinstance(found, dict) else {}
+
+
 def _read_order(run):
   """The ``structure_order`` of a run's results.json, or None."""
-  try:
-    found = json.loads((run / 'results.json').read_text()).get('structure_order')
-  except (OSError, ValueError, AttributeError):
-    return None
+  found = _read_results(run).get('structure_order')
   return found if isinstance(found, dict) and 'class' in found else None
 
 
@@ -191,3 +228,137 @@ def _draw_order(order_ax, coordination_ax, structure_order):
   coordination_ax.bar(values, counts, color=FREE_COLOUR, edgecolor='0.2')
   coordination_ax.set(xlabel='contacts per bubble', ylabel='bubbles',
                       title=f'coordination (mean {z.mean():.3g})' if len(z) else 'coordination')
+
+
+# -- a flow's pictures ----------------------------------------------------------
+
+def _flow_plane(flow_results) -> tuple:
+  """``(a, b)`` axis indices of the flow's plane (its settings, or of its
+  first sweep point; ``"xy"`` where unknown)."""
+  settings = flow_results.get('settings') or (flow_results.get('points') or [{}])[0].get(
+      'settings', {})
+  plane = settings.get('plane', 'xy')
+  return 'xyz'.index(plane[0]), 'xyz'.index(plane[1])
+
+
+def _runs_of(table) -> list:
+  """``(label value or None, row mask)`` for each flow of a flow.csv (a sweep's one a value)."""
+  label = next(iter(table))
+  if label in ('step',):
+    return [(None, np.ones(len(table['time']), bool))]
+  values = table[label]
+  return [(v, values == v) for v in dict.fromkeys(values.tolist())]
+
+
+def draw_flow_stress(ax, table, flow_results) -> list:
+  """The total shear stress ``shear_stress`` against the imposed strain
+  (against time for a relaxation, whose strain is fixed) of each flow in
+  ``table`` (:func:`foam_md.io.tables.read_flow`), and the contact part
+  of the single flow's; returns the lines drawn."""
+  relaxation = (flow_results.get('settings') or {}).get('mode') == 'relaxation'
+  x = 'time' if relaxation else 'strain'
+  label = next(iter(table))
+  a, b = _flow_plane(flow_results)
+  component = 'xx yy zz yz xz xy'.split()[[(0, 0), (1, 1), (2, 2), (1, 2), (0, 2), (0, 1)].index(
+      (min(a, b), max(a, b)))]
+  lines = []
+  for value, rows in _runs_of(table):
+    name = 'total' if value is None else f'{label} = {value:.4g}'
+    lines += ax.plot(table[x][rows], table['shear_stress'][rows], label=name)
+    if value is None:
+      lines += ax.plot(table[x][rows], table[f'contact_stress_{component}'][rows], '--',
+                       label='contact part')
+  ax.set_xlabel(r'time ($\tau$)' if relaxation else r'strain $\gamma$')
+  ax.set_ylabel(r'shear stress $\sigma$ ($\gamma / R_0$)')
+  ax.grid(True, alpha=0.3)
+  ax.legend(fontsize='small')
+  return lines
+
+
+def draw_flow_curve(ax, curve) -> list:
+  """The steady shear stress against rate of a ``curve``
+  (``results.json["flow"]["curve"]``) on log axes, with error bars, and
+  its Herschel-Bulkley fit; returns the lines drawn (data, then fit)."""
+  rates, stress = np.asarray(curve['rates'], float), np.asarray(curve['stress'], float)
+  error = np.asarray([np.nan if e is None else e for e in curve['error']], float)
+  bars = ax.errorbar(rates, stress, yerr=error, fmt='o', label='steady state')
+  lines = [bars.lines[0]]
+  fit = curve.get('herschel_bulkley')
+  if fit is not None:
+    r = np.geomspace(rates.min(), rates.max(), 100)
+    lines += ax.plot(r, fit['yield_stress'] + fit['consistency'] * r ** fit['exponent'],
+                     label=(rf"HB: $\sigma_y$ = {fit['yield_stress']:.3g}, K = "
+                            rf"{fit['consistency']:.3g}, n = {fit['exponent']:.3g}"))
+  ax.set(xscale='log', yscale='log', xlabel=r'shear rate $\dot\gamma$ ($1/\tau$)',
+         ylabel=r'shear stress $\sigma$ ($\gamma / R_0$)')
+  ax.grid(True, which='both', alpha=0.3)
+  ax.legend(fontsize='small')
+  return lines
+
+
+def draw_moduli(ax, moduli) -> list:
+  """G' and G'' against omega of a ``moduli_curve``
+  (``results.json["flow"]["moduli_curve"]``) on log axes; returns the two lines."""
+  omega = np.asarray(moduli['frequency'], float)
+  lines = []
+  for key, label in (('storage', "$G'$"), ('loss', "$G''$")):
+    values = np.asarray([np.nan if v is None else v for v in moduli[key]], float)
+    lines += ax.plot(omega, np.where(values > 0, values, np.nan), 'o-', label=label)
+  ax.set(xscale='log', yscale='log', xlabel=r'$\omega$ (rad$/\tau$)',
+         ylabel=r'modulus ($\gamma / R_0$)')
+  ax.grid(True, which='both', alpha=0.3)
+  ax.legend()
+  return lines
+
+
+def read_trajectory_steps(trajectory) -> list:
+  """The step of every frame of a trajectory."""
+  from foam_md.io.trajectory import read_trajectory
+  return [atoms.info.get('step') for atoms in read_trajectory(trajectory, ':')]
+
+
+def nonaffine_velocities(trajectory, table, flow_results) -> dict:
+  """The non-affine velocities of the last two frames of a flow's
+  trajectory: ``(r1 - r0 - (gamma1 - gamma0) r0_b e_a) / (t1 - t0)`` with
+  the strains and times of flow.csv's rows at the frames' steps (the last
+  flow of a sweep); a bubble that crossed the box (a periodic image, or
+  the sheared boundary) between them is left out (NaN).
+
+  Returns ``{'positions' [n, 3] (the later frame's), 'velocities' [n, 3],
+  'radii' [n], 'box' [3, 3], 'time', 'step'}``."""
+  first, last = read_frame(trajectory, -2), read_frame(trajectory, -1)
+  a, b = _flow_plane(flow_results)
+  _, rows = _runs_of(table)[-1]
+  steps = table['step'][rows]
+  at = {s: k for k, s in enumerate(steps.astype(int).tolist())}
+  if first['step'] not in at or last['step'] not in at or last['step'] <= first['step']:
+    raise FoamInputError(f'{trajectory}: its last two frames (steps {first["step"]}, '
+                         f'{last["step"]}) are not consecutive records of flow.csv')
+  i, j = at[first['step']], at[last['step']]
+  time, strain = table['time'][rows], table['strain'][rows]
+  move = last['positions'] - first['positions']
+  move[:, a] -= (strain[j] - strain[i]) * first['positions'][:, b]
+  lengths = np.linalg.norm(last['box'], axis=1)
+  crossed = np.any(np.abs(move) > 0.25 * lengths, axis=1)
+  velocities = np.where(crossed[:, None], np.nan, move / (time[j] - time[i]))
+  return {'positions': last['positions'], 'velocities': velocities, 'radii': last['radii'],
+          'box': last['box'], 'time': float(time[j]), 'step': last['step'], 'axes': (a, b)}
+
+
+def draw_velocities(ax, field) -> object:
+  """Bubbles (x-y of the flow's plane) and a quiver of their non-affine
+  velocities (:func:`nonaffine_velocities`); returns the quiver."""
+  a, b = field['axes']
+  R, v = field['positions'], field['velocities']
+  circles = [Circle((R[k, a], R[k, b]), field['radii'][k]) for k in range(len(R))]
+  ax.add_collection(PatchCollection(circles, facecolors=FREE_COLOUR, edgecolors='0.2',
+                                    linewidths=0.5, alpha=0.3))
+  quiver = ax.quiver(R[:, a], R[:, b], v[:, a], v[:, b], np.linalg.norm(v, axis=1),
+                     angles='xy', cmap='viridis')
+  ax.figure.colorbar(quiver, ax=ax, label=r'$|v - u|$ ($R_0 / \tau$)')
+  names = 'xyz'
+  ax.set(xlabel=f'{names[a]} ($R_0$)', ylabel=f'{names[b]} ($R_0$)',
+         title=f'non-affine velocities at time {field["time"]:.4g} (step {field["step"]})')
+  ax.set_aspect('equal')
+  ax.autoscale_view()
+  return quiver
