@@ -30,7 +30,7 @@ Numbers must be finite; lengths are in R0, energies in gamma R0^2.
 # the config's tables, in the order a config file usually has them
 TABLES = {'model': 'model', 'structure': 'structure', 'external': '[external]',
           'equilibrate': 'equilibrate', 'sweep': 'sweep', 'output': 'output',
-          'deform': 'deform', 'analysis': 'analysis'}
+          'deform': 'deform', 'analysis': 'analysis', 'flow': 'flow'}
 
 
 def _bounds(t) -> str:
