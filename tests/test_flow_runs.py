@@ -3,7 +3,6 @@ bad flow key and every mode a flow cannot join is one line before anything
 is written; a steady flow writes flow.csv and a summary that agrees with it;
 a rate sweep gives the flow curve and its Herschel-Bulkley fit; the pictures
 draw the numbers of flow.csv and results.json."""
-import functools
 import json
 
 import numpy as np
@@ -98,7 +97,6 @@ def test_scenes_that_cannot_flow_are_refused_before_anything_is_written(tmp_path
   assert not out.exists()
 
 
-@functools.cache
 def _run(tmp_factory, text, name):
   out = tmp_factory.mktemp(name)
   path = out / 'flow.toml'
@@ -124,8 +122,10 @@ def test_steady_flow_writes_flow_csv_and_its_summary(steady):
   np.testing.assert_allclose(table['step'], np.arange(0, 751, 10))
   np.testing.assert_allclose(table['strain'], 0.01 * table['time'], rtol=0, atol=1e-14)
   np.testing.assert_allclose(table['time'][-1], 30., rtol=1e-12)
-  # plane xy: the shear stress is the total stress's xy, contact + viscous
-  np.testing.assert_array_equal(table['shear_stress'], table['stress_xy'])
+  # plane xy: the shear stress is the total stress's xy (symmetric: the
+  # mean-field drag has no viscous stress), contact + viscous
+  assert np.all(table['viscous_stress_xy'] == 0.)
+  np.testing.assert_allclose(table['shear_stress'], table['stress_xy'], rtol=1e-12, atol=1e-17)
   np.testing.assert_allclose(table['stress_xy'],
                              table['contact_stress_xy'] + table['viscous_stress_xy'], atol=1e-15)
   steady_state = summary['steady_state']
