@@ -201,3 +201,60 @@ def test_rate_sweep_gives_the_flow_curve_and_its_fit(tmp_path_factory):
   np.testing.assert_array_equal(data.get_xdata(), rates)
   np.testing.assert_array_equal(data.get_ydata(), curve['stress'])
   np.testing.assert_allclose(line.get_ydata(), again(line.get_xdata()), rtol=1e-9)
+
+
+def test_frequency_sweep_gives_the_moduli_of_each_frequency(tmp_path_factory):
+  frequencies = [0.2, 0.4]
+  text = (FOAM + '\n[flow]\nmode = "oscillatory"\namplitude = 0.01\nfrequency = 0.2\n'
+          'cycles = 2.0\ndt = 0.1\nrecord_every = 5\nchunk = 500\n'
+          f'\n[sweep]\nfrequency = {frequencies}\n')
+  status, run = _run(tmp_path_factory, text, 'moduli')
+  assert status == 0
+  results = json.loads((run / 'results.json').read_text())['flow']
+  table = tables.read_flow(run / 'flow.csv')
+  curve = results['moduli_curve']
+  assert curve['frequency'] == frequencies
+  for k, omega in enumerate(frequencies):
+    rows = table['frequency'] == omega
+    np.testing.assert_allclose(table['strain'][rows], 0.01 * np.sin(omega * table['time'][rows]),
+                               atol=1e-15)
+    m = rheology.oscillatory_moduli(table['time'][rows], table['shear_stress'][rows], omega, 0.01)
+    np.testing.assert_allclose([curve['storage'][k], curve['loss'][k]], [m.storage, m.loss],
+                               rtol=1e-12)
+    # a solid foam: storage above loss, both positive
+    assert curve['storage'][k] > curve['loss'][k] > 0
+  assert 'flow_moduli.png' in {p.name for p in plots.plot_run(run, overwrite=True)}
+  fig = plots._figure((4, 3))
+  storage, loss = plots.draw_moduli(fig.add_subplot(), curve)
+  np.testing.assert_array_equal(storage.get_ydata(), curve['storage'])
+  np.testing.assert_array_equal(loss.get_ydata(), curve['loss'])
+
+
+def test_sigint_stops_a_flow_at_a_chunk_end_and_keeps_its_record(tmp_path, monkeypatch):
+  """A SIGINT that arrives in the first chunk of the flow (sent by an
+  observer there, so the moment is certain) stops it at that chunk's end:
+  exit 130, flow.csv and the trajectory up to there, the summary says so."""
+  import os
+  import signal
+  from foam_md.app import jobs
+  from foam_md.observers import Observer
+  run_flow = jobs.flow.run
+
+  def interrupted(scene, settings, positions=None, observers=(), **kwargs):
+    def send(report):
+      if report.steps > 0:
+        os.kill(os.getpid(), signal.SIGINT)
+    return run_flow(scene, settings, positions, [Observer(send), *observers], **kwargs)
+  monkeypatch.setattr(jobs.flow, 'run', interrupted)
+  path = tmp_path / 'flow.toml'
+  path.write_text(STEADY)
+  out = tmp_path / 'run'
+  assert cli.main(['run', str(path), '--out', str(out), '--quiet']) == 130
+  results = json.loads((out / 'results.json').read_text())
+  assert results['interrupted'] and results['stop_reason'] == 'interrupted by SIGINT'
+  summary = results['flow']
+  assert not summary['completed'] and summary['steps'] == results['steps'] == 400  # one chunk
+  table = tables.read_flow(out / 'flow.csv')
+  assert table['step'][-1] == 400 and table['time'][-1] == pytest.approx(16.)
+  frames = trajectory.read_trajectory(out / 'trajectory.extxyz', ':')
+  assert frames[-1].info['step'] == 400
