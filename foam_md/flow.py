@@ -352,7 +352,7 @@ class FlowRunner(ChunkRunner):
     settings: its :class:`FlowSettings` (their static part is used).
   """
 
-  def __init__(self, scene, settings: FlowSettings):
+  def __init__(self, scene, settings: FlowSettings):  # noqa: C901 (the step closures share the cell maps built here)
     check_scene(scene, settings)
     self.settings = settings
     self.base = scene

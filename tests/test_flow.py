@@ -481,7 +481,7 @@ def test_scenes_that_cannot_flow_are_refused_before_running():
       (Scene(PAIR_START, 1., np.full(3, PAIR_BOX), externals=[Wall((0., 0., 1.), 0.5)]),
        'walls'),
       (Scene(PAIR_START, 1., np.full(3, PAIR_BOX), fixed=[0]), 'fixed bubbles'),
-      (Scene(PAIR_START, 1., np.full(3, 4.3)), 'too thin'),
+      (Scene(PAIR_START, 1., np.full(3, 4.3)), 'box too small'),
   ]
   for scene, words in cases:
     with pytest.raises(FoamInputError) as error:

@@ -63,20 +63,12 @@ def plot_run(run_dir, out_dir=None, overwrite=False):
   if not (has_history or has_trajectory):
     raise FoamInputError(f'{run}: no {_HISTORY} or trajectory.extxyz (or .gsd) to plot')
   path = read_path(run / _SWEEP) if (run / _SWEEP).is_file() else None
-  flow_table = read_flow(run / _FLOW) if (run / _FLOW).is_file() else None
-  flow_results = _read_results(run).get('flow') if flow_table is not None else None
-  flow_results = flow_results or {}
-  curve, moduli = flow_results.get('curve'), flow_results.get('moduli_curve')
-  velocity = (flow_table is not None and has_trajectory
-              and len(read_trajectory_steps(trajectory)) > 1)
+  flow_plots = _flow_plots(run, trajectory)
   names = [n for n, wanted in (('convergence.png', has_history), ('structure.png', has_trajectory),
                                ('summary.png', has_history and has_trajectory),
                                ('stress_strain.png', path is not None),
-                               ('order.png', structure_order is not None),
-                               ('flow_stress.png', flow_table is not None),
-                               ('flow_curve.png', curve is not None),
-                               ('flow_moduli.png', moduli is not None),
-                               ('flow_velocity.png', velocity)) if wanted]
+                               ('order.png', structure_order is not None)) if wanted]
+  names += list(flow_plots)
   existing = [str(out / n) for n in names if (out / n).exists()]
   if existing and not overwrite:
     raise FoamInputError(f'{", ".join(existing)}: file exists; use --force '
@@ -85,38 +77,25 @@ def plot_run(run_dir, out_dir=None, overwrite=False):
   frames = (read_frame(trajectory, 0), read_frame(trajectory, -1)) if has_trajectory else None
   out.mkdir(parents=True, exist_ok=True)
 
+  def summary(fig):
+    grid = fig.add_gridspec(2, 2, height_ratios=(1.2, 1))
+    _draw_structures(fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1]), frames)
+    _draw_convergence(fig.add_subplot(grid[1, :]), history)
+  # name -> (figure size, what draws it)
+  plots = {'convergence.png': ((6.4, 4.2), lambda fig: _draw_convergence(fig.add_subplot(),
+                                                                         history)),
+           'stress_strain.png': ((6.4, 4.2), lambda fig: _draw_stress_strain(fig.add_subplot(),
+                                                                             path)),
+           'structure.png': ((10, 5), lambda fig: _draw_structures(
+               fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2), frames)),
+           'order.png': ((10, 4.5), lambda fig: _draw_order(
+               fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2), structure_order)),
+           'summary.png': ((10, 9), summary), **flow_plots}
   paths = []
   for name in names:
-    if name == 'convergence.png':
-      fig = _figure((6.4, 4.2))
-      _draw_convergence(fig.add_subplot(), history)
-    elif name == 'stress_strain.png':
-      fig = _figure((6.4, 4.2))
-      _draw_stress_strain(fig.add_subplot(), path)
-    elif name == 'structure.png':
-      fig = _figure((10, 5))
-      _draw_structures(fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2), frames)
-    elif name == 'order.png':
-      fig = _figure((10, 4.5))
-      _draw_order(fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2), structure_order)
-    elif name == 'flow_stress.png':
-      fig = _figure((6.4, 4.2))
-      draw_flow_stress(fig.add_subplot(), flow_table, flow_results)
-    elif name == 'flow_curve.png':
-      fig = _figure((6.4, 4.2))
-      draw_flow_curve(fig.add_subplot(), curve)
-    elif name == 'flow_moduli.png':
-      fig = _figure((6.4, 4.2))
-      draw_moduli(fig.add_subplot(), moduli)
-    elif name == 'flow_velocity.png':
-      fig = _figure((6.4, 5.6))
-      draw_velocities(fig.add_subplot(), nonaffine_velocities(trajectory, flow_table,
-                                                              flow_results))
-    else:
-      fig = _figure((10, 9))
-      grid = fig.add_gridspec(2, 2, height_ratios=(1.2, 1))
-      _draw_structures(fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1]), frames)
-      _draw_convergence(fig.add_subplot(grid[1, :]), history)
+    size, draw = plots[name]
+    fig = _figure(size)
+    draw(fig)
     fig.savefig(out / name, dpi=120)
     paths.append(out / name)
   return paths
@@ -309,6 +288,26 @@ def draw_moduli(ax, moduli) -> list:
   ax.grid(True, which='both', alpha=0.3)
   ax.legend()
   return lines
+
+
+def _flow_plots(run, trajectory) -> dict:
+  """The pictures of a flow's run directory that its files allow, name ->
+  (figure size, what draws it); {} for another run."""
+  if not (run / _FLOW).is_file():
+    return {}
+  table = read_flow(run / _FLOW)
+  results = _read_results(run).get('flow') or {}
+  curve, moduli = results.get('curve'), results.get('moduli_curve')
+  plots = {'flow_stress.png': ((6.4, 4.2), lambda fig: draw_flow_stress(fig.add_subplot(),
+                                                                        table, results))}
+  if curve is not None:
+    plots['flow_curve.png'] = ((6.4, 4.2), lambda fig: draw_flow_curve(fig.add_subplot(), curve))
+  if moduli is not None:
+    plots['flow_moduli.png'] = ((6.4, 4.2), lambda fig: draw_moduli(fig.add_subplot(), moduli))
+  if trajectory is not None and len(read_trajectory_steps(trajectory)) > 1:
+    plots['flow_velocity.png'] = ((6.4, 5.6), lambda fig: draw_velocities(
+        fig.add_subplot(), nonaffine_velocities(trajectory, table, results)))
+  return plots
 
 
 def read_trajectory_steps(trajectory) -> list:
