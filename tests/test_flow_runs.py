@@ -171,10 +171,15 @@ def test_flow_pictures_draw_flow_csv(steady):
   np.testing.assert_array_equal(quiver.V, field['velocities'][:, 1])
 
 
-def test_rate_sweep_gives_the_flow_curve_and_its_fit(tmp_path_factory):
+def test_rate_sweep_gives_the_flow_curve_and_its_fit(tmp_path_factory, monkeypatch):
   rates = [0.005, 0.01, 0.02]
+  built = []
+  init = flow.FlowRunner.__init__
+  monkeypatch.setattr(flow.FlowRunner, '__init__',
+                      lambda self, *a, **k: (built.append(1), init(self, *a, **k))[1])
   status, run = _run(tmp_path_factory, STEADY + f'\n[sweep]\nrate = {rates}\n', 'curve')
   assert status == 0
+  assert len(built) == 1  # the rates share one compiled flow
   results = json.loads((run / 'results.json').read_text())
   table = tables.read_flow(run / 'flow.csv')
   assert next(iter(table)) == 'rate'
