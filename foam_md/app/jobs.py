@@ -441,7 +441,8 @@ class FlowPoint(Point):
   """The end state of a flow (:class:`foam_md.flow.FlowResult` ``outcome``):
   real positions in the sheared cell the flow left, analysed on a scene of
   that cell; how it was reached is the flow's (``converged``: the flow ran
-  to its end)."""
+  to its end with no stop reason: one that left the model's range in its
+  last chunk reached the end time, yet did not converge)."""
 
   def __init__(self, scene: Scene, outcome: flow.FlowResult, keys: dict):
     super().__init__(scene.replace(positions=outcome.positions, box=outcome.cell),
@@ -462,8 +463,13 @@ class FlowPoint(Point):
 
   def result_keys(self):
     r = self.outcome.result
-    return dict(converged=self.outcome.completed, steps=int(r.steps), max_force=r.max_force,
+    return dict(converged=_done(self.outcome), steps=int(r.steps), max_force=r.max_force,
                 stop_reason=r.stop_reason, positions=np.asarray(self.outcome.positions).tolist())
+
+
+def _done(outcome: flow.FlowResult) -> bool:
+  """The flow ran to its end and nothing stopped it (the range, a signal)."""
+  return outcome.completed and outcome.result.stop_reason is None
 
 
 class Flow(_Points):
@@ -530,7 +536,7 @@ class Flow(_Points):
     else:
       results['flow'] = {'start': self.start, 'points': [o.summary() for o in self.outcomes],
                          **self._curve(values)}
-    results['converged'] = all(o.completed for o in self.outcomes)
+    results['converged'] = all(_done(o) for o in self.outcomes)
     return results, history
 
   def _curve(self, values) -> dict:
@@ -551,4 +557,4 @@ class Flow(_Points):
     shear = float(o.records.shear_stress[-1])
     return (f'; flow to time {float(o.records.time[-1]):.6g}, strain '
             f'{float(o.records.strain[-1]):.6g}: shear stress {shear:.6g}'
-            + ('' if o.completed else f', stopped: {o.result.stop_reason}'))
+            + ('' if _done(o) else f', stopped: {o.result.stop_reason}'))
