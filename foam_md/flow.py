@@ -233,7 +233,8 @@ class FlowRecord:
     energy: elastic energy U (gamma R0^2); power: ``V sigma_ab gammadot``;
       dissipation: rate D; work, dissipated: their integrals since the start.
     contacts: force-carrying bubble-bubble contacts; made, broken: contact
-      changes since the start (rearrangements).
+      changes since the start (rearrangements), counted between records
+      (a contact made and broken between two records is not seen).
     dt: the step (tau); dt_bound: the stability bound of the last chunk.
   """
   time: jnp.ndarray
@@ -264,7 +265,8 @@ class FlowState:
   ``[n, 3]`` and ``energy`` at them, the stresses ``[3, 3]``, the
   dissipation rate, time, imposed strain, cell tilt, the next step ``dt``
   and its bound, the running work and dissipated energy, the sorted keys of
-  the force-carrying pairs and the contact changes, the imposed rate now,
+  the force-carrying pairs (at the last record) and the contact changes,
+  the steps taken, the imposed rate now,
   the run's end time, and ``fresh`` (nothing evaluated yet: its step
   evaluates the start, at the imposed strain of ``t = 0``)."""
   dynamics: object
@@ -285,6 +287,7 @@ class FlowState:
   keys: jnp.ndarray
   made: jnp.ndarray
   broken: jnp.ndarray
+  count: jnp.ndarray
   gammadot: jnp.ndarray
   t_end: jnp.ndarray
   fresh: jnp.ndarray
@@ -342,9 +345,10 @@ def shear_gradient(settings: FlowSettings, tilt: float) -> np.ndarray:
 
 class FlowRunner(ChunkRunner):
   """A flow of a scene compiled for the static settings (mode, drag, plane,
-  chunk, record cadence, solve bounds): :func:`run` builds one per scene
-  and static settings and reuses it; rate, amplitude, frequency, ``b``,
-  ``kT`` and the run's length are traced (a sweep compiles once).
+  chunk, record cadence, solve bounds, whether there is noise): :func:`run`
+  builds one per scene and static settings and reuses it; rate, amplitude,
+  frequency, ``b``, ``kT`` (> 0), the seed and the run's length are traced
+  (a sweep compiles once).
 
   Args:
     scene: a periodic :class:`~foam_md.scene.Scene` (:func:`check_scene`).
@@ -376,6 +380,7 @@ class FlowRunner(ChunkRunner):
     shift_fn = ref.space.shift
     contacts_fn = ref.parts.contact_forces or (
         lambda R, state, neighbor=None, **kw: ref.parts.evaluate(R, neighbor, **kw)[2])
+    every, thermal = settings.record_every, settings.kT > 0
     pair_count = n * (n - 1) // 2
     n_keys = max(min(pair_count, PAIRS_PER_BUBBLE * n), 1)
     pad_key = n * n
@@ -468,7 +473,7 @@ class FlowRunner(ChunkRunner):
       return FlowState(init_brownian(jax.random.PRNGKey(0), R, mass=jnp.ones((), R.dtype)),
                        energy_state, zeros, zeros, z, jnp.zeros((3, 3), R.dtype),
                        jnp.zeros((3, 3), R.dtype), z, z, z, z, z, z + jnp.inf, z, z,
-                       jnp.full(n_keys, pad_key, jnp.int32), none, none, z, z,
+                       jnp.full(n_keys, pad_key, jnp.int32), none, none, none, z, z,
                        jnp.ones((), bool))
 
     def step(state, neighbor=None, **kwargs):
@@ -479,9 +484,14 @@ class FlowRunner(ChunkRunner):
       strain1, gammadot1 = imposed_strain(mode, t1, flow['rate'], flow['amplitude'],
                                           flow['frequency'])
       dgamma = jnp.where(started, 0., strain1 - state.strain)
-      moved = brownian_step(state.dynamics, drive=flow['b'] * state.velocity,
-                            p_inv=jnp.linalg.inv(P_of(state.tilt)), dt=dt, kT=flow['kT'],
-                            gamma=flow['b'])
+      p_inv = jnp.linalg.inv(P_of(state.tilt))
+      if thermal:
+        moved = brownian_step(state.dynamics, drive=flow['b'] * state.velocity, p_inv=p_inv,
+                              dt=dt, kT=flow['kT'], gamma=flow['b'])
+      else:
+        # brownian's move at kT = 0, without drawing its noise
+        moved = state.dynamics.set(position=move_shift(state.position, dt * state.velocity,
+                                                       p_inv))
       # the start: the noise's key from the seed, the cell at the strain of t = 0
       first = state.dynamics.set(rng=jax.random.PRNGKey(flow['seed']))
       dynamics = jax.tree_util.tree_map(lambda a, b: jnp.where(started, a, b), first, moved)
@@ -489,17 +499,31 @@ class FlowRunner(ChunkRunner):
       scale = jnp.where(started, 0., jnp.max(jnp.linalg.norm(state.force, axis=1)))
       F, energy_state, U, contact_stress = evaluate(R, tilt, state.energy_state, neighbor, kw,
                                                     scale)
-      report = contacts_fn(R, energy_state, neighbor, perturbation=P_of(tilt), **kw)
-      w, viscous, D = velocities(F, report, gammadot1, flow['b'])
-      keys = pair_keys(report)
-      made, broken = changes(state.keys, keys)
+      count = jnp.where(started, 0, state.count + 1)
+      # the contact network is compared at the records (and the end) only
+      due = (count % every == 0) | (t1 >= flow['t_end'] * (1. - 1e-12))
+      none = jnp.zeros((), jnp.int32)
+
+      def network(report):
+        keys = pair_keys(report)
+        return (keys,) + changes(state.keys, keys)
+      contacts_now = lambda: contacts_fn(R, energy_state, neighbor, perturbation=P_of(tilt), **kw)
+      if drag == 'mean_field':
+        w, viscous, D = velocities(F, None, gammadot1, flow['b'])
+        keys, made, broken = lax.cond(due, lambda: network(contacts_now()),
+                                      lambda: (state.keys, none, none))
+      else:
+        report = contacts_now()
+        w, viscous, D = velocities(F, report, gammadot1, flow['b'])
+        keys, made, broken = lax.cond(due, lambda: network(report),
+                                      lambda: (state.keys, none, none))
       shear = state.contact_stress[a, b_axis] + state.viscous_stress[a, b_axis]
       return FlowState(
           dynamics.set(position=R), energy_state, F, w, U, contact_stress, viscous, D, t1,
           strain1, tilt, state.dt, state.dt_bound,
           state.work + volume * shear * dgamma, state.dissipated + state.dissipation * dt, keys,
           state.made + jnp.where(started, 0, made), state.broken + jnp.where(started, 0, broken),
-          gammadot1, jnp.where(started, flow['t_end'], state.t_end), jnp.zeros((), bool))
+          count, gammadot1, jnp.where(started, flow['t_end'], state.t_end), jnp.zeros((), bool))
 
     def record(state):
       P = P_of(state.tilt)
@@ -592,7 +616,7 @@ _RUNNERS = weakref.WeakKeyDictionary()
 
 def _static(settings: FlowSettings) -> tuple:
   return (settings.mode, settings.drag, settings.plane, settings.chunk, settings.record_every,
-          settings.cg_tol, settings.cg_maxiter)
+          settings.cg_tol, settings.cg_maxiter, settings.kT > 0)
 
 
 def flow_runner(scene, settings: FlowSettings) -> FlowRunner:

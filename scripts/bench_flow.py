@@ -5,8 +5,9 @@
     python scripts/bench_flow.py --steps 200 --sizes 100 --models durian
 
 For each model and size: a relaxed random periodic packing (liquid fraction
-0.2, polydispersity 0.1), then the wall time per step (best of 3 runs of
-``--steps`` steps after a first, compiling run) of FIRE (``Scene.equilibrate``
+0.25, polydispersity 0.1), then the wall time per step (best of 3 runs of
+``--steps`` and of twice as many steps after a first, compiling run: the
+difference over ``--steps``) of FIRE (``Scene.equilibrate``
 with a force tolerance it never reaches) and of a steady shear at rate 1e-3
 with each drag law (fixed dt: half the stability bound of the start, the
 ``dt`` column), all in this process; the ratio is the flow step over the
@@ -28,6 +29,7 @@ from foam_md.models import Durian, MorseWitten  # noqa: E402
 from foam_md.scene import Scene  # noqa: E402
 
 MODELS = {'durian': Durian, 'morse_witten': MorseWitten}
+LIQUID_FRACTION = 0.25
 
 
 def best_of(fn, repeat=3):
@@ -40,8 +42,15 @@ def best_of(fn, repeat=3):
   return best
 
 
+def per_step(run, steps):
+  """Wall time per step: the best time of ``2 steps`` less that of
+  ``steps``, over ``steps`` (what a run costs besides, its start, the
+  bound's estimate, compiled-program calls, drops out)."""
+  return (best_of(lambda: run(2 * steps)) - best_of(lambda: run(steps))) / steps
+
+
 def relaxed(name, n):
-  R, radii, box = bubbles.to_arrays(structures.random_packing(n, 0.2, 0.1, seed=1))
+  R, radii, box = bubbles.to_arrays(structures.random_packing(n, LIQUID_FRACTION, 0.1, seed=1))
   scene = Scene(R, radii, box, MODELS[name]())
   if name == 'morse_witten':
     # Durian first: a random start overlaps far beyond Morse-Witten's range
@@ -61,16 +70,17 @@ def main():
   for name in args.models:
     for n in args.sizes:
       scene, R = relaxed(name, n)
-      fire = best_of(lambda: scene.equilibrate(R, force_tol=1e-30, max_steps=steps,
-                                               chunk=steps)) / steps
+      fire = per_step(lambda k: scene.equilibrate(R, force_tol=1e-30, max_steps=k, chunk=k),
+                      steps)
       times = {}
       probe = flow.FlowSettings(mode='steady', rate=1e-3, duration=1.)
       runner = flow.flow_runner(scene, probe)
       dt = 0.5 * runner.start_bound(runner.reference(R), probe.traced())
       for drag in ('mean_field', 'contact'):
-        settings = flow.FlowSettings(mode='steady', rate=1e-3, duration=steps * dt, dt=dt,
-                                     drag=drag, record_every=steps, chunk=steps)
-        times[drag] = best_of(lambda: flow.run(scene, settings, R)) / steps
+        settings = flow.FlowSettings(mode='steady', rate=1e-3, duration=1., dt=dt, drag=drag,
+                                     record_every=steps, chunk=2 * steps)
+        times[drag] = per_step(lambda k: flow.run(scene, settings.replace(duration=k * dt), R),
+                               steps)
       # 10 rates, strain 2 each: rates 0.02 / 2^k, steps of 1e-3 strain at most
       curve_steps = sum(2. / min(1e-3, 0.02 / 2 ** k * dt) for k in range(10))
       rows.append((name, n, scene.uses_neighbor_list, dt, fire, times['mean_field'],
