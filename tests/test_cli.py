@@ -310,3 +310,40 @@ def test_summary_prints_no_negative_zero():
                                                      'external': -0.0},
                        'contacts': [], 'valid': True})
   assert '-0' not in line and 'energy 0 (contacts 0, external 0)' in line
+
+
+def test_examples_lists_the_shipped_scenes_and_copies_one_out(tmp_path, capsys, monkeypatch):
+  code, out, _ = _run(['examples'], capsys)
+  names = sorted(p.stem for p in CONFIGS.glob('*.toml'))
+  assert code == 0 and [line.split()[0] for line in out.splitlines()[:-1]] == names
+  monkeypatch.chdir(tmp_path)
+  code, out, _ = _run(['examples', 'mw_tower'], capsys)  # into the current folder
+  assert code == 0 and (tmp_path / 'mw_tower.toml').read_bytes() == (CONFIGS / 'mw_tower.toml').read_bytes()
+  (tmp_path / 'sub').mkdir()
+  code, out, _ = _run(['examples', 'mw_tower', 'sub'], capsys)  # into a folder, as NAME.toml
+  assert code == 0 and (tmp_path / 'sub' / 'mw_tower.toml').is_file()
+  assert config.load(tmp_path / 'sub' / 'mw_tower.toml') == config.load(CONFIGS / 'mw_tower.toml')
+
+
+@pytest.mark.parametrize('argv, message', [
+    (['examples', 'no_such_scene'], 'examples: no example scene "no_such_scene"; the examples are '),
+    (['examples', 'mw_tower', 'mine.toml'], 'mine.toml exists; not overwritten'),
+    (['examples', 'mw_tower', 'mine.toml/x.toml'], 'no such folder'),
+    (['run', 'example:no_such_scene'], 'examples: no example scene "no_such_scene"'),
+])
+def test_examples_bad_input_is_one_line_and_overwrites_nothing(argv, message, tmp_path, capsys,
+                                                                monkeypatch):
+  monkeypatch.chdir(tmp_path)
+  (tmp_path / 'mine.toml').write_text('# my own scene\n')
+  code, out, err = _run(argv, capsys)
+  assert code == 2 and out == '' and err.count('\n') == 1
+  assert err.startswith('foam-md: error: ') and message in err
+  assert (tmp_path / 'mine.toml').read_text() == '# my own scene\n'
+  assert sorted(p.name for p in tmp_path.iterdir()) == ['mine.toml']  # nothing else written
+
+
+def test_version_is_the_packages(capsys):
+  import foam_md
+  with pytest.raises(SystemExit) as done:
+    cli.main(['--version'])
+  assert done.value.code == 0 and capsys.readouterr().out == f'foam-md {foam_md.__version__}\n'

@@ -1,4 +1,4 @@
-"""Command line: ``foam-md run | render | export | plot``.
+"""Command line: ``foam-md run | render | export | plot | examples``.
 
 Exit statuses of ``foam-md run``: 0 when the run did what was asked
 (converged and valid, or evaluated with ``max_steps = 0`` and valid), 1 when
@@ -25,7 +25,8 @@ from foam_md.errors import FoamInputError
 
 
 def _run(args):
-  from foam_md.app import config
+  from foam_md.app import config, examples
+  args.config = examples.resolve(args.config)  # example:NAME, a shipped scene
   cfg = config.load(args.config)
   use_float64(not cfg.equilibrate.float32)
   enable_compilation_cache()
@@ -131,10 +132,13 @@ def _mesh_command(sub, name, help, out_help, subdivisions, func):
 
 
 def parser():
+  from foam_md import __version__
+  from foam_md.app import examples
   p = argparse.ArgumentParser(prog='foam-md', description='Wet foams on jax-md.')
+  p.add_argument('--version', action='version', version=f'foam-md {__version__}')
   sub = p.add_subparsers(dest='command', required=True)
   run = sub.add_parser('run', help='equilibrate the scene of a TOML config')
-  run.add_argument('config', help='scene config (.toml)')
+  run.add_argument('config', help='scene config (.toml), or example:NAME for a shipped scene')
   run.add_argument('--out', help='run directory (default runs/<config name>)')
   run.add_argument('--force', action='store_true', help='overwrite outputs already there')
   run.add_argument('--quiet', action='store_true', help='print nothing but errors')
@@ -155,6 +159,10 @@ def parser():
   plo.add_argument('--out', help='directory for the plots (default: the run directory)')
   plo.add_argument('--force', action='store_true', help='overwrite existing plots')
   plo.set_defaults(func=_plot)
+  exa = sub.add_parser('examples', help='list the shipped example scenes, or copy one out')
+  exa.add_argument('name', nargs='?', help='the scene to copy')
+  exa.add_argument('dest', nargs='?', help='file or folder to copy it to (default: here)')
+  exa.set_defaults(func=examples.command)
   return p
 
 
