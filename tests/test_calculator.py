@@ -1,11 +1,13 @@
 """The ASE calculator: ASE's optimisers and constraints on foam_md energies."""
 import numpy as np
 import pytest
-from ase.calculators.fd import calculate_numerical_forces
+from ase.calculators.calculator import PropertyNotImplementedError
+from ase.calculators.fd import calculate_numerical_forces, calculate_numerical_stress
 from ase.constraints import FixAtoms
-from ase.optimize import BFGS
+from ase.filters import FrechetCellFilter
+from ase.optimize import BFGS, FIRE
 
-from foam_md import structures
+from foam_md import barostat, bubbles, structures
 from foam_md.calculator import FoamCalculator
 from foam_md.external import HarmonicCage
 from foam_md.models import Durian, MorseWitten
@@ -71,3 +73,73 @@ def test_externals_and_periodic_cells():
   pair.calc = FoamCalculator(Durian(), externals=[HarmonicCage(r0=0.5)])
   # both bubbles at r = 1: the cage stretch is 0.5 each, no overlap
   assert pair.get_potential_energy() == pytest.approx(2 * 0.5 ** 2, rel=1e-14)
+
+
+# -- stress and ASE's cell tools -------------------------------------------------
+
+def _shaken_crystal(liquid_fraction=0.25, shear=None, seed=0):
+  atoms = structures.fcc_crystal(liquid_fraction, (2, 2, 2))
+  if shear is not None:  # a triclinic cell: the box and bubbles deformed by F
+    atoms.set_cell(atoms.cell[:] @ np.asarray(shear).T, scale_atoms=True)
+  atoms.positions += np.random.default_rng(seed).normal(scale=0.02, size=atoms.positions.shape)
+  return atoms
+
+
+SHEAR = [[1.02, 0.03, -0.01], [0.0, 0.99, 0.02], [0.01, 0.0, 1.0]]
+
+
+@pytest.mark.parametrize('model', [Durian(), MorseWitten()], ids=['durian', 'morse_witten'])
+def test_stress_is_ases_sign_and_voigt_order_of_the_scene_stress(model):
+  # one calculator sees a cubic cell first, then a triclinic one: the second is
+  # the first's compiled program deformed (a perturbation), checked against a
+  # scene built on the triclinic cell itself and against ASE's finite
+  # differences of the energy under strain
+  calc = FoamCalculator(model)
+  first = _shaken_crystal()
+  first.calc = calc
+  first.get_stress()
+  atoms = _shaken_crystal(shear=SHEAR, seed=1)
+  atoms.calc = calc
+  stress = atoms.get_stress()
+  positions, radii, box = bubbles.to_arrays(atoms)
+  S = Scene(positions, radii, box, model).stress(positions)
+  assert np.abs(S - S.T).max() < 1e-12 and np.abs(S - np.diag(np.diag(S))).max() > 1e-4
+  xx, yy, zz, yz, xz, xy = -S[0, 0], -S[1, 1], -S[2, 2], -S[1, 2], -S[0, 2], -S[0, 1]
+  np.testing.assert_allclose(stress, [xx, yy, zz, yz, xz, xy], rtol=1e-10, atol=1e-14)
+  np.testing.assert_allclose(stress, calculate_numerical_stress(atoms, eps=1e-6), atol=1e-9)
+  # ASE's pressure is minus a third of its stress trace: the osmotic pressure
+  assert -stress[:3].mean() == pytest.approx(np.trace(S) / 3, rel=1e-12) and np.trace(S) > 0
+  assert calc.results['valid']
+
+
+def test_free_space_has_no_stress():
+  atoms = structures.fcc_cluster(0.2)
+  atoms.calc = FoamCalculator(Durian())
+  with pytest.raises(PropertyNotImplementedError):
+    atoms.get_stress()
+
+
+def test_frechet_cell_filter_relaxes_box_and_bubbles_as_the_barostat():
+  # the same shaken crystal relaxed to the same osmotic pressure by ASE (FIRE
+  # on FrechetCellFilter, which minimises E + p V over the cell and positions)
+  # and by foam_md.barostat.relax_at_pressure (isotropic box scaling, brentq):
+  # the same volume, liquid fraction and an fcc crystal at rest
+  from threadpoolctl import threadpool_limits
+  pressure = 0.05
+  atoms = _shaken_crystal()
+  atoms.calc = FoamCalculator(Durian())
+  # numpy's many-threaded BLAS is slower than one thread on these 105-number
+  # problems of the optimiser, badly so on a loaded machine
+  with threadpool_limits(1):
+    opt = FIRE(FrechetCellFilter(atoms, scalar_pressure=pressure), logfile=None)
+    assert opt.run(fmax=1e-8, steps=1000)
+  positions, radii, box = bubbles.to_arrays(_shaken_crystal())
+  reference = barostat.relax_at_pressure(Scene(positions, radii, box, Durian()), pressure=pressure)
+  assert reference.converged
+  assert atoms.get_volume() == pytest.approx(abs(np.linalg.det(reference.state.box)), rel=1e-8)
+  assert -atoms.get_stress()[:3].mean() == pytest.approx(pressure, rel=1e-7)
+  assert np.abs(atoms.get_stress()[3:]).max() < 1e-8  # no shear stress left
+  assert np.abs(atoms.get_forces()).max() < 1e-8
+  cell = atoms.cell.cellpar()
+  np.testing.assert_allclose(cell[3:], 90., atol=1e-6)  # the cubic cell stays cubic
+  np.testing.assert_allclose(cell[:3], cell[0], rtol=1e-7)
