@@ -204,7 +204,7 @@ def outer_mask(positions, radii=None):
 
 
 def liquid_fraction(radii, box):
-  """Liquid fraction 1 - sum_i (4/3) pi R_i^3 / |det box| of a periodic region.
+  """Liquid fraction ``1 - sum_i (4/3) pi R_i^3 / |det box|`` of a periodic region.
 
   Args:
     radii: [n] radii (units of R0).

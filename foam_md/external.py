@@ -23,7 +23,7 @@ Vector = tuple[float, float, float]
 
 def harmonic_cage(displacement: Callable, center=(0., 0., 0.), r0: float = 1.0,
                   k: float = 1.0) -> Callable:
-  """Harmonic cage of eq. 8 of the original study, summed over bubbles:
+  """Harmonic cage of eq. 8 of the original study, summed over bubbles::
 
       V = sum_i k (|r_i - c| - r0)^2  for |r_i - c| > r0, else 0.
 

@@ -58,7 +58,7 @@ class EmptyState(Unbounded):
 
 @dataclasses.dataclass
 class States:
-  """The states of the terms of a :func:`combine`d interaction, in order."""
+  """The states of the terms of an interaction made by :func:`combine`, in order."""
   parts: tuple
 
   @property

@@ -12,13 +12,15 @@ The contact forces of a foam minimise Phi(f) = sum psi(f_c; R) + (1/2) f.G.f -
 f.delta over f >= 0 (see ``foam_md.morse_witten``); the derivation of every
 formula here is in ``docs/physics.md``.
 
-Arguments shared by the functions:
+Arguments shared by the functions::
+
   cos_theta: cosines of the angle from a contact direction, any shape.
   f: contact forces >= 0 (gamma R0), any shape.
   R: bubble radius (R0), broadcast against ``f``.
   xp: the array module, NumPy (the default, for the mesh code of
     ``foam_md.viz.shapes`` and the references of ``foam_md.analytic``) or
     ``jax.numpy`` (the differentiable solver); this module imports no JAX.
+
 Each returns an array of the broadcast shape of its array arguments.
 """
 import numpy as np

@@ -5,7 +5,7 @@ interaction (built by the model itself, :mod:`foam_md.models`), the external
 terms the scene declares (and no others), the free mask and the neighbour
 policy (all pairs for small systems, a jax-md neighbour list for large
 ones). It runs the minimiser (:mod:`foam_md.equilibrate`) and evaluates
-states for the analysis (:mod:`foam_md.analysis`).
+states for the analysis (:mod:`foam_md.analysis`)::
 
     scene = Scene.from_atoms(structures.fcc_cluster(0.2), model=MorseWitten(),
                              fixed='outer')

@@ -252,3 +252,52 @@ def test_plot_run_with_history_only_and_bad_runs(run_dir, tmp_path):
   (empty / 'history.csv').write_text('step,force\n1,2\n')
   with pytest.raises(FoamInputError, match='missing column max_force, mean_force'):
     plots.plot_run(empty)
+
+
+def _lid_over_bubble(tmp_path, backend, size=300):
+  """Pixels of one bubble under a translucent lid, seen from above at the
+  default angle (the lid is between the camera and the bubble's top), with and
+  without the lid, the camera the same (it frames the bubbles only).
+
+  Returns (with lid, without lid, the bubble's mask), float RGB [h, w, 3].
+  """
+  scene = {'model': 'durian', 'positions': [[0., 0., 0.]], 'radii': [1.0], 'fixed': [False],
+           'contacts': [], 'box': None}
+  pictures = []
+  for walls in ([{'kind': 'wall', 'normal': [0., 0., -1.], 'offset': -1.0}], []):
+    path = tmp_path / f'{backend}_{len(walls)}.json'
+    path.write_text(json.dumps({**scene, 'walls': walls}))
+    out = render.render_path(path, tmp_path / f'{backend}_{len(walls)}.png', backend=backend,
+                             size=(size, size))
+    pictures.append(imread(out)[..., :3].astype(float))
+  with_lid, bare = pictures
+  return with_lid, bare, np.abs(bare - 1.).max(axis=2) > 0.02
+
+
+@pytest.mark.parametrize('backend', ['matplotlib', 'pyvista'])
+def test_a_translucent_lid_is_drawn_in_front_of_the_bubble_below_it(backend, tmp_path):
+  # Seen from above, the lid is in front of the bubble's upper part: each pixel
+  # there is the lid blended over what the bubble alone shows,
+  #   lid over bubble = L + (1 - a) (B - white)
+  # with L the lid over the white background beside the bubble and a the lid's
+  # opacity. The other order (the bubble drawn over the lid, as when the lid's
+  # two big triangles were depth-sorted by their middle) differs from it by
+  # a a_b (lid - bubble colour), ~0.05 in blue.
+  if backend == 'pyvista':
+    pytest.importorskip('pyvista', reason='pyvista is not installed (extra "render")')
+    assert render.pyvista_status()[0]
+  with_lid, bare, bubble = _lid_over_bubble(tmp_path, backend)
+  rows = np.flatnonzero(bubble.any(axis=1))
+  top, height = rows[0], rows[-1] - rows[0]
+  checked = 0
+  for row in top + (np.array([0.06, 0.09, 0.12, 0.15]) * height).astype(int):
+    cols = np.flatnonzero(bubble[row])
+    middle = cols[len(cols) // 2]
+    # the lid beside the bubble on the same row (the lid is wider than the bubble)
+    beside = with_lid[row, cols[0] - 8]
+    assert np.abs(beside - 1.).max() > 0.05, ('no lid beside the bubble', row, cols[0], top, height)
+    expected = beside + (1 - render.WALL_OPACITY) * (bare[row, middle] - 1.)
+    window = with_lid[row - 1:row + 2, middle - 1:middle + 2].reshape(-1, 3)
+    np.testing.assert_allclose(np.median(window, axis=0), expected, atol=0.02)
+    checked += 1
+  assert checked == 4

@@ -5,7 +5,8 @@ and lit, facets darker with their rims outlined, fixed bubbles in another
 colour, walls as translucent planes (cylinders as tubes) and a periodic box
 as lines. No display and no GPU are needed.
 
-Backends:
+Backends::
+
   'pyvista'     VTK off-screen. VTK >= 9.4 chooses an OpenGL window at run
                 time: X, then EGL, then OSMesa. With a software EGL (Mesa
                 llvmpipe: Debian packages libegl1, libegl-mesa0,
@@ -17,6 +18,7 @@ Backends:
   'auto'        pyvista when it renders here, else matplotlib (with a
                 warning naming the reason); matplotlib for formats pyvista
                 does not write (pdf, svg, ...).
+
 A cross-section (a plane cutting the meshes, with the walls as lines and a
 dotted sphere of the same volume around each centre) is drawn with matplotlib.
 """
@@ -45,6 +47,15 @@ from foam_md.viz.shapes import scene_meshes, tube_meshes
 FREE_COLOUR = '#6fa8dc'
 FIXED_COLOUR = '#e69138'
 WALL_COLOUR = '#8c8c8c'
+# Translucent walls (planes) and tubes (cylinders), in both backends.
+WALL_OPACITY = 0.25
+TUBE_OPACITY = 0.15
+# The matplotlib fallback sorts whole triangles by their mean depth (the
+# painter's algorithm): a wall is cut into this many squares a side, so that
+# each piece is sorted against the bubble faces right behind or before it
+# (two triangles a wall put its middle's depth on all of it: a lid was drawn
+# behind the top half of the bubble under it).
+WALL_DIVISIONS = 48
 # Facets are drawn in their bubble's colour times this.
 _FACET_SHADE = 0.6
 _BACKENDS = ('auto', 'pyvista', 'matplotlib')
@@ -309,6 +320,17 @@ def _square(normal, offset, centre, size):
   return middle + 0.5 * size * np.array([a + b, a - b, -a - b, -a + b])
 
 
+def _grid_triangles(corners, n):
+  """Triangles ``[2 n^2, 3, 3]`` tiling the parallelogram of ``corners``
+  ``[4, 3]`` (in order around it) in ``n x n`` cells."""
+  t = np.linspace(0., 1., n + 1)
+  a, b = corners[1] - corners[0], corners[3] - corners[0]
+  grid = corners[0] + t[:, None, None] * a + t[None, :, None] * b  # [n + 1, n + 1, 3]
+  p, q, r, s = grid[:-1, :-1], grid[1:, :-1], grid[1:, 1:], grid[:-1, 1:]
+  return np.concatenate([np.stack([p, q, r], -2).reshape(-1, 3, 3),
+                         np.stack([p, r, s], -2).reshape(-1, 3, 3)])
+
+
 def _box_edges(box):
   """[12, 2, 3] edges of the cell spanned by the rows of box."""
   a = np.asarray(box, dtype=float)
@@ -339,12 +361,12 @@ def _draw_pyvista(scene, meshes, walls, out, options):
       plotter.add_mesh(pyvista.PolyData(rims.reshape(-1, 3), lines=lines), color='black', line_width=1.5)
     for normal, offset in walls:
       plane = pyvista.PolyData(_square(normal, offset, centre, 1.1 * extent), [4, 0, 1, 2, 3])
-      plotter.add_mesh(plane, color=WALL_COLOUR, opacity=0.25)
+      plotter.add_mesh(plane, color=WALL_COLOUR, opacity=WALL_OPACITY)
     tube = _tubes(scene)
     if len(tube):
       cells = np.hstack([np.full((len(tube), 1), 3), np.arange(3 * len(tube)).reshape(-1, 3)])
       plotter.add_mesh(pyvista.PolyData(tube.reshape(-1, 3), cells.ravel()), color=WALL_COLOUR,
-                       opacity=0.15, smooth_shading=True)
+                       opacity=TUBE_OPACITY, smooth_shading=True)
     if scene.get('box') is not None:
       edges = _box_edges(scene['box'])
       lines = np.hstack([np.full((12, 1), 2), np.arange(24).reshape(-1, 2)]).ravel()
@@ -384,13 +406,16 @@ def _draw_matplotlib(scene, meshes, walls, out, options):
                                     np.full(len(shade), _opacity(group, options))]))
     polygons.append(triangles)
   for normal, offset in walls:
-    # Two triangles: mplot3d (3.11) pads a ragged polygon list with garbage.
-    polygons.append(_square(normal, offset, centre, 1.1 * extent)[[[0, 1, 2], [0, 2, 3]]])
-    colours.append(np.tile([*to_rgb(WALL_COLOUR), 0.2], (2, 1)))
+    # Triangles (mplot3d (3.11) pads a ragged polygon list with garbage), small
+    # ones, so that the depth sort puts each piece where it belongs
+    triangles = _grid_triangles(_square(normal, offset, centre, 1.1 * extent), WALL_DIVISIONS)
+    polygons.append(triangles)
+    colours.append(np.tile([*to_rgb(WALL_COLOUR), WALL_OPACITY], (len(triangles), 1)))
   tube = _tubes(scene)
   polygons.append(tube)
-  colours.append(np.tile([*to_rgb(WALL_COLOUR), 0.08], (len(tube), 1)))
-  # One collection, so that mplot3d depth-sorts walls and bubbles together.
+  colours.append(np.tile([*to_rgb(WALL_COLOUR), TUBE_OPACITY], (len(tube), 1)))
+  # One collection, so that mplot3d depth-sorts walls and bubbles together
+  # (pyvista blends in true depth order per pixel, by depth peeling).
   ax.add_collection3d(Poly3DCollection(np.concatenate(polygons), facecolors=np.concatenate(colours),
                                        linewidths=0))
   if len(rims):

@@ -15,6 +15,7 @@ Construction. Every vertex of an icosphere is a direction u and sits at r(u) u
 from the shape origin, so the mesh is star-shaped: it is watertight and free of
 self-intersection as long as every spherical triangle keeps its orientation
 and r > 0.
+
   1. Facets. Along a great circle leaving n_c the height z = r(u) u.n_c rises
      out of the dip to a maximum, where the free surface is parallel to the
      facet (the rim, at theta_c ~ sqrt(f/2pi) to leading order); where the
@@ -41,6 +42,7 @@ and r > 0.
      `info['centroid_shift']` (solved by fixed-point iteration). So the two
      facets of a contact coincide exactly when x_i + x_j = -delta, whatever
      the shift.
+
 Where the free surface stays below the facet plane even at its maximum
 (crowded bubbles: fcc at f = 0.5 by up to 0.006 R), the rim is a small step.
 `capped=False` gives the raw surface, clipped to r >= R/2 so it stays
