@@ -1,0 +1,82 @@
+"""The gallery's examples (examples/plot_*.py) run, in one process (their JAX
+compilations shared with the rest of the suite's), and print what their
+docstrings promise: numbers checked here against the analytic references."""
+import runpy
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pytest
+
+from foam_md import analytic
+
+EXAMPLES = Path(__file__).resolve().parent.parent / 'examples'
+
+
+@pytest.fixture(scope='module')
+def ran(tmp_path_factory):
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt
+  work = tmp_path_factory.mktemp('examples')
+  done = {}
+
+  def run(name):
+    if name not in done:
+      with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(work)
+        plt.close('all')
+        done[name] = runpy.run_path(str(EXAMPLES / f'{name}.py'), run_name='__main__')
+        done[name]['_figures'] = len(plt.get_fignums())
+        plt.close('all')
+    return done[name], work
+  return run
+
+
+def test_every_example_is_tested():
+  assert sorted(p.stem for p in EXAMPLES.glob('plot_*.py')) == sorted(
+      name.removeprefix('test_') for name in globals() if name.startswith('test_plot_'))
+
+
+def test_plot_fcc_cell(ran):
+  g, _ = ran('plot_fcc_cell')
+  assert g['result'].converged and g['report'].valid and g['_figures'] == 1
+  assert np.abs(g['result'].position[0]).max() < 1e-9  # back at the centre of the 12
+
+
+def test_plot_two_bubbles(ran):
+  g, _ = ran('plot_two_bubbles')
+  for name in ('Morse-Witten', 'Durian'):
+    np.testing.assert_allclose(g['numerical'][name], g['exact'][name], atol=1e-9)
+  # the analytic references themselves, as analytic.morse_witten_cage states them
+  assert analytic.morse_witten_cage(0.5).position == pytest.approx(0.8476162, abs=1e-7)
+  assert g['_figures'] == 1
+
+
+def test_plot_relaxed_foam(ran):
+  g, work = ran('plot_relaxed_foam')
+  results = g['results']
+  assert results['converged'] and results['valid'] and results['n_bubbles'] == 24
+  # every bubble of a relaxed jammed foam is pressed, so the contacts carry the
+  # pressure: the contact virial sum f d / (3 V) is the reported pressure
+  volume = abs(np.linalg.det(results['box']))
+  virial = sum(c['force'] * c['distance'] for c in results['contacts']) / (3 * volume)
+  assert virial == pytest.approx(results['pressure'], rel=1e-9) and results['pressure'] > 0
+  assert (work / 'relaxed_foam.png').stat().st_size > 10_000
+
+
+def test_plot_moduli(ran):
+  g, _ = ran('plot_moduli')
+  m = g['moduli']
+  assert m.converged and 0 < m.shear < m.bulk
+  C = np.asarray(m.voigt)
+  np.testing.assert_allclose(C, C.T, atol=1e-10)
+  assert np.linalg.eigvalsh(C).min() > 0  # a stable solid
+
+
+def test_plot_column(ran):
+  g, work = ran('plot_column')
+  zigzag = analytic.durian_zigzag(1.8, 1.15)
+  assert g['results']['column_structure']['kind'] == 'zigzag'
+  np.testing.assert_allclose(g['walls'], zigzag.wall_force, rtol=1e-8)
+  np.testing.assert_allclose(g['pairs'], zigzag.pair_force, rtol=1e-8)
+  assert (work / 'column.png').stat().st_size > 10_000
