@@ -16,6 +16,7 @@ import os
 import subprocess
 import sys
 import sysconfig
+import tarfile
 import tomllib
 import zipfile
 from pathlib import Path
@@ -67,10 +68,12 @@ def test_the_wheel_carries_every_package_and_the_example_scenes(installed):
   shipped = sorted(Path(n).stem for n in names if n.startswith('foam_md/examples/'))
   assert shipped == examples.names() and 'mw_fcc_fixed_cage' in shipped
   assert 'foam_md-%s.dist-info/licenses/LICENSE' % foam_md.__version__ in names
-  # the sdist has the configs/ the wheel's examples come from
-  import tarfile
+  # the sdist has the configs/ the wheel's examples come from, and the citation
   members = tarfile.open(installed['sdist']).getnames()
-  assert f'foam_md-{foam_md.__version__}/configs/mw_fcc_fixed_cage.toml' in members
+  root = f'foam_md-{foam_md.__version__}'
+  for name in ('configs/mw_fcc_fixed_cage.toml', 'CITATION.cff', 'CHANGELOG.md', 'LICENSE',
+               'examples/plot_fcc_cell.py'):
+    assert f'{root}/{name}' in members, name
 
 
 def test_installed_foam_md_is_the_wheels_and_reports_its_version(installed):
