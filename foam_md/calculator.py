@@ -36,8 +36,9 @@ class FoamCalculator(Calculator):
   Args:
     model: the interaction (default :class:`~foam_md.models.Durian`).
     externals: cages, fields and walls as for :class:`~foam_md.scene.Scene`
-      (a periodic cell with fields or walls that a change of the cell does not
-      map onto themselves keeps its first cell).
+      (in a periodic cell, fields, and walls that a change of the cell does not
+      map onto themselves, work in the first cell only: another cell is a
+      :class:`~foam_md.errors.FoamInputError`).
     neighbor_list: ``'auto'``, True or False.
 
   After a calculation, ``results['valid']`` tells whether the Morse-Witten
@@ -73,6 +74,10 @@ class FoamCalculator(Calculator):
     if box is None:
       ev = body.evaluate(positions)
       forces, stress, scene = ev.forces, None, body
+    elif np.array_equal(box, body.base.space.box):  # the first cell: fields and walls work
+      scene = body.base
+      ev = scene.evaluate(positions)
+      forces, stress = ev.forces, scene.stress(positions)
     else:
       F = np.linalg.solve(body.base.space.box, box).T  # this cell = F (first cell)
       body.check(F, 'FoamCalculator')

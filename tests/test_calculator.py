@@ -6,6 +6,7 @@ from ase.calculators.fd import calculate_numerical_forces, calculate_numerical_s
 from ase.constraints import FixAtoms
 from ase.filters import FrechetCellFilter
 from ase.optimize import BFGS, FIRE
+from ase.stress import full_3x3_to_voigt_6_stress
 
 from foam_md import barostat, bubbles, structures
 from foam_md.calculator import FoamCalculator
@@ -143,3 +144,21 @@ def test_frechet_cell_filter_relaxes_box_and_bubbles_as_the_barostat():
   cell = atoms.cell.cellpar()
   np.testing.assert_allclose(cell[3:], 90., atol=1e-6)  # the cubic cell stays cubic
   np.testing.assert_allclose(cell[:3], cell[0], rtol=1e-7)
+
+
+def test_a_periodic_cell_with_a_field_works_in_its_first_cell_only():
+  from foam_md.errors import FoamInputError
+  from foam_md.external import Gravity
+  atoms = _shaken_crystal()
+  field = Gravity(bond_number=0.05)
+  atoms.calc = FoamCalculator(Durian(), externals=[field])
+  positions, radii, box = bubbles.to_arrays(atoms)
+  scene = Scene(positions, radii, box, Durian(), [field])
+  e_contacts, e_external, forces, _ = scene.evaluate(positions)
+  assert atoms.get_potential_energy() == pytest.approx(float(e_contacts + e_external), rel=1e-12)
+  np.testing.assert_allclose(atoms.get_forces(), forces, atol=1e-14)
+  np.testing.assert_allclose(atoms.get_stress(), full_3x3_to_voigt_6_stress(-scene.stress(positions)),
+                             atol=1e-14)
+  atoms.set_cell(atoms.cell[:] * 1.01, scale_atoms=True)
+  with pytest.raises(FoamInputError, match='FoamCalculator: external fields'):
+    atoms.get_forces()
