@@ -12,6 +12,7 @@ import jax
 
 jax.config.update('jax_enable_x64', True)
 
+import tempfile
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -24,7 +25,8 @@ from foam_md.app.runner import run_config
 from foam_md.viz import render
 
 path = examples.path('column_zigzag_durian')  # a shipped scene
-results = run_config(config.load(path), Path('column'), overwrite=True, log=lambda line: None)
+out = Path(tempfile.mkdtemp(prefix='foam_md_'))  # the run directory and picture go here
+results = run_config(config.load(path), out / 'run', log=lambda line: None)
 zigzag = analytic.durian_zigzag(1.8, 1.15)
 walls = [c['force'] for c in results['contacts'] if c.get('wall') is not None]
 pairs = [c['force'] for c in results['contacts'] if c.get('wall') is None]
@@ -33,7 +35,7 @@ print(f'wall force {np.mean(walls):.6f} (closed form {zigzag.wall_force:.6f}), '
       f'pair force {np.mean(pairs):.6f} (closed form {zigzag.pair_force:.6f})')
 
 # %%
-picture = render.render_path('column', 'column.png', size=(500, 700), overwrite=True, elev=10)
+picture = render.render_path(out / 'run', out / 'column.png', size=(500, 700), elev=10)
 fig, ax = plt.subplots(figsize=(4, 5.6))
 ax.imshow(imread(picture))
 ax.set_axis_off()

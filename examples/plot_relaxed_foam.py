@@ -11,6 +11,7 @@ import jax
 
 jax.config.update('jax_enable_x64', True)
 
+import tempfile
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -34,13 +35,14 @@ seed = 1
 [equilibrate]
 force_tol = 1e-9
 ''')
-results = run_config(scene, Path('relaxed_foam'), overwrite=True, log=lambda line: None)
+out = Path(tempfile.mkdtemp(prefix='foam_md_'))  # the run directory and picture go here
+results = run_config(scene, out / 'run', log=lambda line: None)
 print(f"converged: {results['converged']}, valid: {results['valid']}, "
       f"pressure {results['pressure']:.4f}, {len(results['contacts'])} contacts")
 
 # %%
 # The picture (pyvista where it renders, else matplotlib).
-picture = render.render_path('relaxed_foam', 'relaxed_foam.png', size=(600, 600), overwrite=True)
+picture = render.render_path(out / 'run', out / 'relaxed_foam.png', size=(600, 600))
 fig, ax = plt.subplots(figsize=(5, 5))
 ax.imshow(imread(picture))
 ax.set_axis_off()

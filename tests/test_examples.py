@@ -2,6 +2,7 @@
 compilations shared with the rest of the suite's), and print what their
 docstrings promise: numbers checked here against the analytic references."""
 import runpy
+import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -24,6 +25,7 @@ def ran(tmp_path_factory):
     if name not in done:
       with pytest.MonkeyPatch.context() as mp:
         mp.chdir(work)
+        mp.setattr(tempfile, 'tempdir', str(work))  # the examples' run folders
         plt.close('all')
         done[name] = runpy.run_path(str(EXAMPLES / f'{name}.py'), run_name='__main__')
         done[name]['_figures'] = len(plt.get_fignums())
@@ -61,7 +63,7 @@ def test_plot_relaxed_foam(ran):
   volume = abs(np.linalg.det(results['box']))
   virial = sum(c['force'] * c['distance'] for c in results['contacts']) / (3 * volume)
   assert virial == pytest.approx(results['pressure'], rel=1e-9) and results['pressure'] > 0
-  assert (work / 'relaxed_foam.png').stat().st_size > 10_000
+  assert g['picture'].stat().st_size > 10_000
 
 
 def test_plot_moduli(ran):
@@ -79,4 +81,4 @@ def test_plot_column(ran):
   assert g['results']['column_structure']['kind'] == 'zigzag'
   np.testing.assert_allclose(g['walls'], zigzag.wall_force, rtol=1e-8)
   np.testing.assert_allclose(g['pairs'], zigzag.pair_force, rtol=1e-8)
-  assert (work / 'column.png').stat().st_size > 10_000
+  assert g['picture'].stat().st_size > 10_000
