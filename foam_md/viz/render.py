@@ -51,7 +51,8 @@ WALL_COLOUR = '#8c8c8c'
 WALL_OPACITY = 0.25
 TUBE_OPACITY = 0.15
 # The matplotlib fallback sorts whole triangles by their mean depth (the
-# painter's algorithm): a wall is cut into this many squares a side, so that
+# painter's algorithm): a wall is cut into this many squares a side (a tube
+# into this many bands along its axis), so that
 # each piece is sorted against the bubble faces right behind or before it
 # (two triangles a wall put its middle's depth on all of it: a lid was drawn
 # behind the top half of the bubble under it).
@@ -262,9 +263,10 @@ def _walls(scene):
   return walls
 
 
-def _tubes(scene):
-  """Triangles ``[t, 3, 3]`` of the scene's cylindrical walls (translucent tubes)."""
-  tubes = tube_meshes(scene)
+def _tubes(scene, rings=2):
+  """Triangles ``[t, 3, 3]`` of the scene's cylindrical walls (translucent
+  tubes), ``rings - 1`` bands along each."""
+  tubes = tube_meshes(scene, rings=rings)
   return np.concatenate([m.vertices[m.faces] for m in tubes]) if tubes else np.zeros((0, 3, 3))
 
 
@@ -411,7 +413,7 @@ def _draw_matplotlib(scene, meshes, walls, out, options):
     triangles = _grid_triangles(_square(normal, offset, centre, 1.1 * extent), WALL_DIVISIONS)
     polygons.append(triangles)
     colours.append(np.tile([*to_rgb(WALL_COLOUR), WALL_OPACITY], (len(triangles), 1)))
-  tube = _tubes(scene)
+  tube = _tubes(scene, rings=WALL_DIVISIONS + 1)  # short bands, depth-sorted each
   polygons.append(tube)
   colours.append(np.tile([*to_rgb(WALL_COLOUR), TUBE_OPACITY], (len(tube), 1)))
   # One collection, so that mplot3d depth-sorts walls and bubbles together

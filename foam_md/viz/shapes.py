@@ -366,11 +366,12 @@ def scene_meshes(results, subdivisions=4, capped=True):
   return meshes
 
 
-def tube_meshes(results, sections=64):
+def tube_meshes(results, sections=64, rings=2):
   """One open tube mesh per cylindrical wall of a results.json dictionary
   (``walls`` entries of kind 'cylinder'), named 'cylinder_<k>' (k: the wall's
   index). A tube spans the periodic box along its axis, or the bubbles' extent
-  along it (plus a radius at each end) in free space."""
+  along it (plus a radius at each end) in free space; ``sections`` vertices
+  around it on each of ``rings`` rings along it (>= 2)."""
   _, positions, radii, _ = _scene(results)
   meshes = []
   for k, wall in enumerate(_list(results, 'walls')):
@@ -395,10 +396,10 @@ def tube_meshes(results, sections=64):
     b = np.cross(axis, a)
     phi = 2. * np.pi * np.arange(sections) / sections
     ring = radius * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
-    vertices = np.concatenate([center + ring + lo * axis, center + ring + hi * axis])
+    vertices = np.concatenate([center + ring + t * axis for t in np.linspace(lo, hi, rings)])
     p, q = np.arange(sections), (np.arange(sections) + 1) % sections
-    faces = np.concatenate([np.stack([p, q, p + sections], 1),
-                            np.stack([q, q + sections, p + sections], 1)])
+    band = np.concatenate([np.stack([p, q, p + sections], 1), np.stack([q, q + sections, p + sections], 1)])
+    faces = np.concatenate([band + r * sections for r in range(rings - 1)])
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     mesh.metadata['name'] = f'cylinder_{k}'
     meshes.append(mesh)
