@@ -82,3 +82,17 @@ def test_plot_column(ran):
   np.testing.assert_allclose(g['walls'], zigzag.wall_force, rtol=1e-8)
   np.testing.assert_allclose(g['pairs'], zigzag.pair_force, rtol=1e-8)
   assert g['picture'].stat().st_size > 10_000
+
+
+def test_plot_sheared_foam(ran):
+  g, _ = ran('plot_sheared_foam')
+  assert all(s.result.converged and s.analysis.valid for s in g['path'])
+  # linear response: the relaxed modulus (the exact Hessian with the non-affine
+  # relaxation) against the stresses of relaxed simple shears of 1e-5, whose
+  # rotation part adds the prestress term (rotation invariance of the energy)
+  S = g['S']
+  assert g['slope'] + g['slope_yx'] == pytest.approx(2 * g['C66'] - (S[0, 0] + S[1, 1]) / 2, rel=1e-3)
+  assert abs(g['slope'] + g['slope_yx'] - 2 * g['C66']) > 0.01  # the term is not negligible here
+  # the path stress of simple shear in the xy plane is -stress_xy
+  np.testing.assert_allclose(g['stress'], [-s.stress[0, 1] for s in g['path']], atol=1e-15)
+  assert g['_figures'] == 1
