@@ -54,3 +54,24 @@ def test_the_site_builds_with_warnings_as_errors(tmp_path):
   api = (out / 'api.html').read_text()
   # autodoc found the docstrings (not just the headings)
   assert 'FoamCalculator' in api and 'relax_at_pressure' in api and 'Scene' in api
+
+
+def _commands(markdown, heading):
+  """The lines of the first code block under ``## heading`` of a Markdown text."""
+  section = markdown.split(f'\n## {heading}\n', 1)[1].split('\n## ', 1)[0]
+  block = section.split('```', 2)[1]
+  return [line.strip() for line in block.splitlines()[1:] if line.strip() and not line.startswith('#')]
+
+
+def test_the_readmes_install_and_test_commands_are_what_ci_runs():
+  readme = (ROOT / 'README.md').read_text()
+  ci = [line.strip() for line in (ROOT / '.ci' / 'run').read_text().splitlines()]
+  for heading in ('Install', 'Test'):
+    commands = _commands(readme, heading)
+    assert commands and all(command in ci for command in commands), (heading, commands)
+
+
+def test_the_readmes_links_to_the_docs_exist():
+  readme = (ROOT / 'README.md').read_text()
+  links = re.findall(r'\]\(((?!https?:)[^)#]+)', readme)
+  assert links and [link for link in links if not (ROOT / link).exists()] == []
