@@ -1,4 +1,5 @@
-"""The application layer: config files, run orchestration, Dask sweeps and the CLI.
+"""The application layer: config files, run orchestration, Dask sweeps, the
+shipped example scenes and the CLI.
 
 Nothing in the engine imports from here.
 """
