@@ -75,9 +75,10 @@ class FoamCalculator(Calculator):
       ev = body.evaluate(positions)
       forces, stress, scene = ev.forces, None, body
     elif np.array_equal(box, body.base.space.box):  # the first cell: fields and walls work
-      scene = body.base
-      ev = scene.evaluate(positions)
-      forces, stress = ev.forces, scene.stress(positions)
+      # (P = I, traced like any later cell's, so the program compiles once)
+      scene, P = body.base, np.eye(3)
+      ev = scene.evaluate(positions, perturbation=P)
+      forces, stress = ev.forces, scene.stress(positions, perturbation=P)
     else:
       F = np.linalg.solve(body.base.space.box, box).T  # this cell = F (first cell)
       body.check(F, 'FoamCalculator')
