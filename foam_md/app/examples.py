@@ -77,6 +77,8 @@ def copy(name: str, dest=None) -> Path:
       out.write(source.read_bytes())
   except FileExistsError:
     raise FoamInputError(f'examples: {target} exists; not overwritten') from None
+  except OSError as error:
+    raise FoamInputError(f'examples: cannot write {target} ({error.strerror})') from None
   return target
 
 
