@@ -29,7 +29,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from foam_md.errors import FoamInputError
-from foam_md.walls import Cylinder, _across
+from foam_md.walls import Cylinder, across
 
 # a bond whose phyllotactic count lambda |dz| is farther than this from an
 # integer belongs to no lattice: the column is disordered
@@ -70,7 +70,7 @@ def frame(cylinder: Cylinder):
   """``(center [3], axis [3], e1 [3], e2 [3])``: the axis and two unit
   vectors across it (``e1 x e2 = axis``) of a cylinder."""
   axis = np.asarray(cylinder.axis, float)
-  e1 = _across(axis)
+  e1 = across(axis)
   return np.asarray(cylinder.center, float), axis, e1, np.cross(axis, e1)
 
 
@@ -120,7 +120,10 @@ def _chord(vector, rho):
   return np.hypot(2. * r * np.sin(0.5 * vector[0] / r), vector[1])
 
 
-def identify(positions, pairs, cylinder: Cylinder, period: Optional[float] = None) -> ColumnStructure:
+# noqa: C901 below: one decision list over the column's classes (bamboo,
+# zigzag, helices, line slips), in the order the classification is tried
+def identify(positions, pairs, cylinder: Cylinder,  # noqa: C901
+             period: Optional[float] = None) -> ColumnStructure:
   """The structure of a column of bubbles in ``cylinder``.
 
   Args:
@@ -200,20 +203,28 @@ def identify(positions, pairs, cylinder: Cylinder, period: Optional[float] = Non
 
 
 def column_structure(results: dict) -> Optional[dict]:
-  """``identify`` of a ``results.json`` dictionary (its ``positions``,
-  ``contacts`` that carry force between bubbles, its first cylindrical wall
-  and the box's length along the axis), as JSON; None without a cylinder."""
-  walls = [w for w in results.get('walls') or [] if w.get('kind') == 'cylinder']
-  if not walls:
+  """:func:`state_structure` of a ``results.json`` dictionary (its
+  ``positions``, ``box``, ``walls`` and ``contacts``)."""
+  walls = [Cylinder(radius=w['radius'], axis=tuple(w['axis']), center=tuple(w['center']))
+           for w in results.get('walls') or [] if w.get('kind') == 'cylinder']
+  return state_structure(results['positions'], results.get('box'), walls,
+                         results.get('contacts') or [])
+
+
+def state_structure(positions, box, walls, contacts) -> Optional[dict]:
+  """``identify`` of a state, as JSON: bubbles at ``positions`` ``[n, 3]``
+  with the ``contacts`` records that carry force between bubbles, in the
+  first :class:`~foam_md.walls.Cylinder` of ``walls``, periodic along its
+  axis with the length of ``box`` (None: free space) along it; None
+  without a cylinder."""
+  cylinders = [w for w in walls if isinstance(w, Cylinder)]
+  if not cylinders:
     return None
-  w = walls[0]
-  cylinder = Cylinder(radius=w['radius'], axis=tuple(w['axis']), center=tuple(w['center']))
-  pairs = contact_pairs(results.get('contacts') or [])
+  cylinder = cylinders[0]
   period = None
-  if results.get('box') is not None:
-    box = np.asarray(results['box'], float)
-    period = float(np.max(np.abs(box @ np.asarray(cylinder.axis))))
-  return identify(results['positions'], pairs, cylinder, period).to_json()
+  if box is not None:
+    period = float(np.max(np.abs(np.asarray(box, float) @ np.asarray(cylinder.axis))))
+  return identify(positions, contact_pairs(contacts), cylinder, period).to_json()
 
 
 def column_scene(n: int, ratio: float, period: float, model=None, positions=None,
@@ -266,15 +277,6 @@ def random_column(n: int, tube: Cylinder, period: float, radius: float = 1.0, se
 def contact_pairs(records: Sequence[dict]) -> list:
   """``[(i, j)]`` of the bubble pairs of ``contacts`` records that carry force."""
   return [(c['i'], c['j']) for c in records if 'j' in c and c['force'] > 0]
-
-
-def annotate(results: dict) -> dict:
-  """``results`` (a ``results.json`` dictionary, or a sweep point with the
-  scene's keys) with its ``column_structure`` where it has a cylinder."""
-  structure = column_structure(results)
-  if structure is not None:
-    results['column_structure'] = structure
-  return results
 
 
 def uniform_packing(l: int, m: int, n: int, radius: float = 1.0):

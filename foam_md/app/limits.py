@@ -7,7 +7,7 @@ a one-line error naming its key instead of a NaN, a traceback or an abort.
 import math
 
 from foam_md.errors import FoamInputError
-from foam_md.neighbors import ALL_PAIRS_MAX
+from foam_md import neighbors
 
 # Representable ranges, so that no sum, difference or product a run forms
 # (k r^2, Bo R^3, |R_i - R_j|^2) overflows float64, or float32 for forces of
@@ -34,9 +34,8 @@ MAX_BUBBLES = 10**7
 CELL_BYTES = 64
 PAIR_BYTES = 64  # all pairs: [n, n] displacements, distances and masks
 MEMORY_MAX = 256 * 2**30
-# A compiled chunk holds its history (16 bytes a step) and its recorded frames
-# (FRAME_BYTES a bubble: position, force) in memory: at most CHUNK_MAX steps.
-CHUNK_MAX = 10**6
+# A compiled chunk's recorded frames take FRAME_BYTES a bubble (position,
+# force); foam_md.scene.CHUNK_MAX bounds its steps.
 FRAME_BYTES = 56
 
 
@@ -72,7 +71,7 @@ def check_size(cfg, n: int, box_sides, key: str) -> None:
                          'bubbles fit in memory')
   memory = n * cfg.model.bytes_per_bubble
   eq = cfg.equilibrate
-  listed = eq.neighbor_list is True or (eq.neighbor_list == 'auto' and n > ALL_PAIRS_MAX)
+  listed = neighbors.wanted(n, eq.neighbor_list)
   if not listed:
     memory += n * n * PAIR_BYTES
   elif box_sides is not None:
