@@ -15,6 +15,7 @@ Construction. Every vertex of an icosphere is a direction u and sits at r(u) u
 from the shape origin, so the mesh is star-shaped: it is watertight and free of
 self-intersection as long as every spherical triangle keeps its orientation
 and r > 0.
+
   1. Facets. Along a great circle leaving n_c the height z = r(u) u.n_c rises
      out of the dip to a maximum, where the free surface is parallel to the
      facet (the rim, at theta_c ~ sqrt(f/2pi) to leading order); where the
@@ -41,6 +42,7 @@ and r > 0.
      `info['centroid_shift']` (solved by fixed-point iteration). So the two
      facets of a contact coincide exactly when x_i + x_j = -delta, whatever
      the shift.
+
 Where the free surface stays below the facet plane even at its maximum
 (crowded bubbles: fcc at f = 0.5 by up to 0.006 R), the rim is a small step.
 `capped=False` gives the raw surface, clipped to r >= R/2 so it stays
@@ -368,11 +370,12 @@ def scene_meshes(results, subdivisions=4, capped=True):
   return meshes
 
 
-def tube_meshes(results, sections=64):
+def tube_meshes(results, sections=64, rings=2):
   """One open tube mesh per cylindrical wall of a results.json dictionary
   (``walls`` entries of kind 'cylinder'), named 'cylinder_<k>' (k: the wall's
   index). A tube spans the periodic box along its axis, or the bubbles' extent
-  along it (plus a radius at each end) in free space."""
+  along it (plus a radius at each end) in free space; ``sections`` vertices
+  around it on each of ``rings`` rings along it (>= 2)."""
   positions, radii, _ = _scene(results)
   meshes = []
   for k, wall in enumerate(_list(results, 'walls')):
@@ -395,10 +398,10 @@ def tube_meshes(results, sections=64):
     b = np.cross(axis, a)
     phi = 2. * np.pi * np.arange(sections) / sections
     ring = radius * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
-    vertices = np.concatenate([center + ring + lo * axis, center + ring + hi * axis])
+    vertices = np.concatenate([center + ring + t * axis for t in np.linspace(lo, hi, rings)])
     p, q = np.arange(sections), (np.arange(sections) + 1) % sections
-    faces = np.concatenate([np.stack([p, q, p + sections], 1),
-                            np.stack([q, q + sections, p + sections], 1)])
+    band = np.concatenate([np.stack([p, q, p + sections], 1), np.stack([q, q + sections, p + sections], 1)])
+    faces = np.concatenate([band + r * sections for r in range(rings - 1)])
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     mesh.metadata['name'] = f'cylinder_{k}'
     meshes.append(mesh)
