@@ -45,8 +45,9 @@ MODELS = ('durian', 'morse_witten')
 
 def mason_1995_shear(phi):
   """Mason, Bibette & Weitz, PRL 75, 2051 (1995): G' = 1.6 (sigma/a) phi (phi - phi_c),
-  phi_c = 0.71, monodisperse emulsions (a the droplet radius)."""
-  return 1.6 * phi * np.maximum(phi - 0.71, 0.)
+  phi_c = 0.635 (their abstract: random close packing of solid spheres),
+  monodisperse emulsions (a the droplet radius)."""
+  return 1.6 * phi * np.maximum(phi - 0.635, 0.)
 
 
 def princen_kiss_1986_shear(phi):
@@ -124,7 +125,8 @@ def contact_forces(n, liquid_fraction=0.25, seed=0):
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
   parser.add_argument('--n', type=int, default=400, help='bubbles of the force-distribution run')
-  parser.add_argument('--no-forces', action='store_true', help='skip the force-distribution run')
+  parser.add_argument('--no-forces', action='store_true',
+                      help='skip the force-distribution run (validation.json keeps the last one)')
   args = parser.parse_args()
   data = {'r32': r32(), 'random': random_foam_curves(),
           'fcc': {str(k): v for k, v in fcc_pressures().items()}}
@@ -185,6 +187,8 @@ def main():
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(DOCS / 'validation_forces.png', dpi=120)
+  else:
+    data['forces'] = json.loads((DOCS / 'validation.json').read_text())['forces']
   (DOCS / 'validation.json').write_text(json.dumps(data, indent=1) + '\n')
 
 
