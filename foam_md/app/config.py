@@ -287,7 +287,8 @@ class Equilibrate(scene.Equilibrate, kw_only=True):
     neighbor_list: true, false or ``"auto"``; skin: its skin (R0).
     float32: run in single precision.
     prerelax: relax with Durian springs before a Morse-Witten run (``"auto"``:
-      for random packings, which overlap far past the Morse-Witten range).
+      for random packings and any start outside the model's range; ``false``
+      refuses such a start).
     pressure: relax the periodic box with the bubbles to this osmotic
       pressure (gamma / R0; :func:`foam_md.barostat.relax_at_pressure`);
       pressure_axis: scale only that box length, to the axial stress
@@ -317,7 +318,8 @@ class Sweep(Params, kw_only=True):
   all), of ``liquid_fraction`` or of ``seed`` (a random packing's), or of
   a ``[flow]``'s ``rate`` (steady: a flow curve) or ``frequency``
   (oscillatory: G' and G'' against omega; one compilation for all);
-  ``batch`` runs all ``r0`` points at once as one vmapped chunk. A single
+  ``batch`` runs the ``r0`` points as vmapped chunks, in parts of at most
+  ``foam_md.app.jobs.BATCH_POINTS`` (256; a signal is taken between parts). A single
   number is a sweep of one point."""
   r0: Union[NonNegative, Annotated[list[NonNegative], Meta(min_length=1)], None] = None
   liquid_fraction: Union[Fraction, Annotated[list[Fraction], Meta(min_length=1)], None] = None
