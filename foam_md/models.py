@@ -183,16 +183,11 @@ class MorseWittenPairs(Params, tag='morse_witten_pairs', tag_field='name', kw_on
   force_threshold: Annotated[float, Meta(gt=0)] = physics.ACCURATE_FORCE
   # the contacts are as stiff as Morse-Witten's (see MorseWitten.default_dt)
   default_dt = 0.05
+  # pairwise as Durian's: the same range, tolerances and memory
   bytes_per_bubble = Durian.bytes_per_bubble
-
-  def interaction_range(self, radii) -> float:
-    return 2. * float(np.max(radii))
-
-  def default_force_tol(self, dtype) -> float:
-    return precision.force_tol(dtype)
-
-  def check_force_tol(self, force_tol: float, dtype) -> None:
-    """Forces are resolved to round-off: every tolerance > 0 is reachable."""
+  interaction_range = Durian.interaction_range
+  default_force_tol = Durian.default_force_tol
+  check_force_tol = Durian.check_force_tol
 
   def build(self, space, radii, walls, neighbors: Optional[NeighborPolicy], free) -> ModelParts:
     radii = jnp.asarray(radii, dtype=float)
@@ -280,12 +275,13 @@ class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):
       neighbor_fn = neighbors.neighbor_fn(space, self.interaction_range(radii))
     energy = stateless(fns.energy_fn, uses_neighbor=True)
     radii = jnp.asarray(radii, dtype=float)
-    all_i, all_j = contacts_lib.all_pairs(radii.shape[0])
 
     def contact_forces(R, state, neighbor=None, **kwargs):
       # the interaction's state holds the forces of its last solve, candidate
-      # by candidate in the order of these contacts
-      i, j = contacts_lib.neighbor_pairs(neighbor) if neighbor is not None else (all_i, all_j)
+      # by candidate in the order of these contacts; the n (n - 1) / 2 table
+      # only without a list, and only when traced (a flow's records)
+      i, j = (contacts_lib.neighbor_pairs(neighbor) if neighbor is not None
+              else contacts_lib.all_pairs(radii.shape[0]))
       con = contacts_lib.all_contacts(space.displacement, R, radii, i, j, walls, self.margin,
                                       **kwargs)
       return durian_lib.ContactForces(con, jnp.where(con.mask, state.force, 0.))

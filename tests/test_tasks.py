@@ -151,7 +151,7 @@ def test_a_seed_sweep_needs_a_random_packing_and_is_one_sweep():
   pair = SWEEP.split('[structure]')[0] + '[structure]\nkind = "pair"\n'
   with pytest.raises(FoamInputError, match=r'^sweep\.seed: kind "pair" has no seed to vary'):
     config.loads(pair + '[sweep]\nseed = [0, 1]\n')
-  with pytest.raises(FoamInputError, match=r'^sweep: give one of r0, liquid_fraction, seed$'):
+  with pytest.raises(FoamInputError, match=r'^sweep: give one of r0, liquid_fraction, seed, rate, frequency$'):
     config.loads(SWEEP + 'liquid_fraction = [0.2]\n')
   with pytest.raises(FoamInputError, match=r'^sweep\.seed\[1\]: must be >= 0, got -1$'):
     config.loads(SWEEP.replace('seed = [0, 1, 2]', 'seed = [0, -1]'))

@@ -148,11 +148,12 @@ def connect(workers: Optional[int] = None, scheduler: Optional[str] = None):
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
       # silence_logs: a point's failure is reported by the sweep, not by the nanny's
-      # warnings; no dashboard, and the scheduler's HTTP server on a free port (its
+      # warnings, nor by a worker's heartbeat error (with traceback) when the
+      # scheduler closes first at a shutdown (seen under load); no dashboard, and the scheduler's HTTP server on a free port (its
       # default, 8787, may be another cluster's: a warning on stderr)
       cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                          dashboard_address=':0', scheduler_kwargs={'dashboard': False},
-                                         silence_logs=logging.ERROR)
+                                         silence_logs=logging.CRITICAL)
     finally:
       signal.signal(signal.SIGINT, previous)
     with cluster, distributed.Client(cluster) as client:
