@@ -35,7 +35,12 @@ def _make_and_probe(path: Path, names) -> None:
       if folder.exists() and not folder.is_dir():
         raise NotADirectoryError(errno.ENOTDIR, 'is a file, not a folder', str(folder))
       if not folder.is_dir():
-        folder.mkdir()
+        try:
+          folder.mkdir()
+        except FileExistsError:
+          if not folder.is_dir():
+            raise
+          continue  # made meanwhile by another process (a sweep's workers): theirs
         made.append(folder)
     for name in names:
       os.close(os.open(path / name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
