@@ -13,8 +13,8 @@ empty state for stateless transformations, an :class:`Interaction` is
   the displacement function, so jax-md's ``perturbation`` and ``box`` work.
 
 A state is a pytree with ``overflow`` (traced bool: it ran out of capacity,
-redo the work with a larger one), ``capacity`` (host int, or None for a
-state without one) and ``out_of_range`` (traced bool: the last evaluation
+redo the work with a larger one), ``capacity`` (host int, a tuple of ints
+for a state with several sizes, or None for a state without one) and ``out_of_range`` (traced bool: the last evaluation
 left the model's range of validity, e.g. the Morse-Witten contact equations
 lost their solution; a run stops at the step where that happens). Durian and the external fields have an empty state; the
 Morse-Witten state holds the last contact forces and the slot table
@@ -123,6 +123,8 @@ def next_capacity(state) -> Optional[object]:
   capacity = state.capacity
   if capacity is None or not bool(jnp.any(state.overflow)):
     return capacity
+  if isinstance(capacity, tuple):  # a state with several sizes grows them all
+    return tuple(c + max(4, c // 4) for c in capacity)
   return capacity + max(4, capacity // 4)
 
 

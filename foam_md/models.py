@@ -277,14 +277,14 @@ class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):
     radii = jnp.asarray(radii, dtype=float)
 
     def contact_forces(R, state, neighbor=None, **kwargs):
-      # the interaction's state holds the forces of its last solve, candidate
-      # by candidate in the order of these contacts; the n (n - 1) / 2 table
-      # only without a list, and only when traced (a flow's records)
+      # the interaction's state holds the forces of its last solve, which it
+      # puts in the order of these contacts; the n (n - 1) / 2 table only
+      # without a list, and only when traced (a flow's records)
       i, j = (contacts_lib.neighbor_pairs(neighbor) if neighbor is not None
               else contacts_lib.all_pairs(radii.shape[0]))
       con = contacts_lib.all_contacts(space.displacement, R, radii, i, j, walls, self.margin,
                                       **kwargs)
-      return durian_lib.ContactForces(con, jnp.where(con.mask, state.force, 0.))
+      return durian_lib.ContactForces(con, jnp.where(con.mask, state.list_forces(con.i.shape[0]), 0.))
     # a fixed bubble's contacts shape its free neighbours through G: the
     # minimiser keeps every contact
     return ModelParts(neighbor_fn, energy, fns.evaluate, fns.interaction, neighbor_fn,

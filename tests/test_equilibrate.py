@@ -175,7 +175,7 @@ def test_morse_witten_slot_table_regrows_when_contacts_form():
   R = structures.fcc_cluster(0.2).positions * 1.15
   scene = Scene(R, 1.0, model=MorseWitten(), externals=[HarmonicCage(r0=1.9)],
                 neighbor_list=True)
-  assert scene.parts.minimised.init(jnp.asarray(R), scene.allocate()).capacity == 4
+  assert scene.parts.minimised.init(jnp.asarray(R), scene.allocate()).capacity[0] == 4
   result = scene.equilibrate(chunk=50)
   assert result.converged and result.reallocations >= 2 and result.stop_reason is None
   # a second run starts with the table the first one grew to: no redo

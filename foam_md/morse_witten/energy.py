@@ -125,16 +125,24 @@ class Solution:
 class MorseWittenState:
   """What a Morse-Witten minimiser carries from step to step.
 
+  The solve runs on the contacts of the slot table only, gathered from the
+  contact list (``[c]``, every pair of the neighbour list) into ``[m]``
+  entries: a neighbour list holds about three pairs for each candidate, and
+  every vector of the solve would otherwise be three times as long.
+
   Attributes:
-    force: ``[c]`` the contact forces of the last solve.
-    i, j, wall: ``[c]`` the candidate each force belongs to (-2: none yet).
-    in_table: ``[c]`` candidates the slot table holds.
-    slots: the slot table ``[n, k]`` (``k`` is the state's capacity).
-    overflow: a bubble had more candidates than ``k`` slots.
+    force: ``[m]`` the contact forces of the last solve.
+    index: ``[m]`` where each entry sits in the contact list.
+    i, j, wall: ``[m]`` the candidate each entry belongs to (-2: none).
+    in_table: ``[c]`` contacts of the list the slot table holds.
+    slots: the slot table ``[n, k]`` over the ``[m]`` entries.
+    overflow: a bubble had more candidates than ``k`` slots, or the table
+      more contacts than ``m`` entries.
     out_of_range: the last solve hit the convexity cap or met negative
       curvature: the contact equations have no physical solution there.
   """
   force: jnp.ndarray
+  index: jnp.ndarray
   i: jnp.ndarray
   j: jnp.ndarray
   wall: jnp.ndarray
@@ -144,8 +152,14 @@ class MorseWittenState:
   out_of_range: jnp.ndarray
 
   @property
-  def capacity(self) -> int:
-    return self.slots.contact.shape[1]
+  def capacity(self) -> tuple:
+    """``(k, m)``: slots per bubble, entries of the table."""
+    return self.slots.contact.shape[1], self.force.shape[0]
+
+  def list_forces(self, c: int):
+    """``[c]`` the forces in the order of the contact list (0 off the table)."""
+    used = self.i > -2
+    return jnp.zeros(c, self.force.dtype).at[self.index].add(jnp.where(used, self.force, 0.))
 
 
 class MorseWittenFunctions(NamedTuple):
@@ -273,52 +287,82 @@ def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, boun
   a minimiser's energy, with the last forces and slot table in the state."""
   n = radii.shape[0]
 
+  def table_contacts(con):
+    """``[c]`` the contacts the slot table holds: the candidates and those
+    within a slightly wider margin, so that the table stays valid (contacts
+    that left it carry zero force) until a candidate outside it appears,
+    instead of being rebuilt whenever one crosses."""
+    scale = jnp.where(con.is_wall, radii[con.i], 0.5 * (radii[con.i] + radii[con.j]))
+    # padding entries of a neighbour list have i == j
+    near = ((con.i != con.j) | con.is_wall) & (con.overlap > -TABLE_MARGIN * margin * scale)
+    return near | con.mask
+
   @jax.jit
-  def most_candidates(R, nbr):
+  def sizes(R, nbr):
+    """The most candidates of a bubble, and the contacts of the table, at ``R``."""
     con = geometry(R, nbr)
     pair = (con.mask & ~con.is_wall).astype(jnp.int32)
     count = jnp.zeros(n, jnp.int32).at[con.i].add(con.mask.astype(jnp.int32))
-    return jnp.max(count.at[jnp.where(con.is_wall, 0, con.j)].add(pair))
+    return (jnp.max(count.at[jnp.where(con.is_wall, 0, con.j)].add(pair)),
+            jnp.sum(table_contacts(con)))
 
   def init(R, neighbor=None, capacity=None) -> MorseWittenState:
     """The state before the first solve (host): no contact known, no slot
-    table built. Its capacity is the most candidate contacts of a bubble at
-    ``R`` plus 4 (all pairs: at most ``max_contacts``), and at least
+    table built. Its capacity ``(k, m)``: the most candidate contacts of a
+    bubble at ``R`` plus 4 slots (all pairs: at most ``max_contacts``), and
+    a quarter more entries than the table's contacts at ``R``; at least
     ``capacity``."""
     c = jax.eval_shape(geometry, jnp.asarray(R), neighbor).i.shape[0]
-    k = max(int(most_candidates(jnp.asarray(R), neighbor)) + 4, capacity or 0)
+    most, table = (int(x) for x in sizes(jnp.asarray(R), neighbor))
+    k_min, m_min = capacity or (0, 0)
+    k = max(most + 4, k_min)
     k = max(min(k, max_contacts) if bounded else k, 1)
-    none = -2 * jnp.ones(c, jnp.int32)
-    table = jnp.full((n, k), c, jnp.int32)
-    zeros_c = jnp.zeros(c, jnp.int32)
-    slots = Slots(table, table < c, jnp.zeros_like(table), zeros_c, zeros_c, jnp.zeros((), bool))
-    return MorseWittenState(jnp.zeros(c, radii.dtype), none, none, none, jnp.zeros(c, bool),
-                            slots, jnp.zeros((), bool), jnp.zeros((), bool))
+    m = min(max(table + max(table // 4, 16), m_min), c)
+    none = -2 * jnp.ones(m, jnp.int32)
+    table = jnp.full((n, k), m, jnp.int32)
+    zeros_m = jnp.zeros(m, jnp.int32)
+    slots = Slots(table, table < m, jnp.zeros_like(table), zeros_m, zeros_m, jnp.zeros((), bool))
+    return MorseWittenState(jnp.zeros(m, radii.dtype), zeros_m, none, none, none,
+                            jnp.zeros(c, bool), slots, jnp.zeros((), bool), jnp.zeros((), bool))
 
   def apply(R, state: MorseWittenState, neighbor=None, force_scale=0., **kwargs):
     """``(energy, state)``: the solve starts from the forces of the last call
-    (contact by contact, where the same candidate is at the same index; a
-    rebuilt neighbour list falls back to the single-contact guess) and stops
-    at ``step_tol * force_scale`` (clipped to ``[tol, max(tol, 1e-3)]``)."""
+    (contact by contact, where the same candidate is at the same place of
+    the list; a rebuilt neighbour list falls back to the single-contact guess)
+    and stops at ``step_tol * force_scale`` (clipped to ``[tol, max(tol, 1e-3)]``)."""
     con = geometry(R, neighbor, **kwargs)
     fixed = lax.stop_gradient(con)
-    same = (state.i == con.i) & (state.j == con.j) & (state.wall == con.wall)
-    # the table holds the contacts within a slightly wider margin: it stays
-    # valid (contacts that left it carry zero force) until a candidate
-    # outside it appears, instead of being rebuilt whenever one crosses
-    scale = jnp.where(con.is_wall, radii[con.i], 0.5 * (radii[con.i] + radii[con.j]))
-    near = ((con.i != con.j) | con.is_wall) & (fixed.overlap > -TABLE_MARGIN * margin * scale)
-    slots, in_table = lax.cond(
-        jnp.all(same) & ~jnp.any(fixed.mask & ~state.in_table),
-        lambda: (state.slots, state.in_table),
-        lambda: (build_slots(fixed.set(mask=near | fixed.mask), n, state.capacity),
-                 near | fixed.mask))
-    problem = contact_problem(con, slots, radii)
+    c, (k, m) = con.i.shape[0], state.capacity
+    used = state.i > -2
+    same = used & (state.i == fixed.i[state.index]) & (state.j == fixed.j[state.index]) \
+        & (state.wall == fixed.wall[state.index])
+
+    def keep():
+      return state.index, state.in_table, state.slots, jnp.zeros((), bool), state.force, same
+
+    def rebuild():
+      in_table = table_contacts(fixed)
+      count = jnp.sum(in_table)
+      index = jnp.nonzero(in_table, size=m, fill_value=0)[0].astype(jnp.int32)
+      entry = jnp.arange(m) < count
+      slots = build_slots(jax.tree_util.tree_map(lambda a: a[index], fixed).set(mask=entry), n, k)
+      # the last forces, by place in the list, where the candidate there is unchanged
+      f_list = jnp.zeros(c, state.force.dtype).at[state.index].add(jnp.where(same, state.force, 0.))
+      reuse = jnp.zeros(c, jnp.int32).at[state.index].add(same.astype(jnp.int32)) > 0
+      return index, in_table, slots, count > m, f_list[index], reuse[index] & entry
+
+    index, in_table, slots, too_many, f0, reuse = lax.cond(
+        jnp.all(same | ~used) & ~jnp.any(fixed.mask & ~state.in_table), keep, rebuild)
+    entry = jnp.arange(m) < jnp.sum(in_table)
+    sub = jax.tree_util.tree_map(lambda a: a[index], con)
+    sub = sub.set(mask=sub.mask & entry)
+    problem = contact_problem(sub, slots, radii)
     solve_tol = jnp.clip(step_tol * force_scale, tol, max(tol, 1e-3))
-    res = solve_problem(problem.stopped(), state.force, same, solve_tol)
+    res = solve_problem(problem.stopped(), f0, reuse, solve_tol)
     f = lax.stop_gradient(res.force)
-    new = lax.stop_gradient(MorseWittenState(f, con.i, con.j, con.wall, in_table, slots,
-                                             slots.overflow,
+    ids = [jnp.where(entry, x[index], -2) for x in (fixed.i, fixed.j, fixed.wall)]
+    new = lax.stop_gradient(MorseWittenState(f, index, *ids, in_table, slots,
+                                             slots.overflow | too_many,
                                              problem.at_limit(f) | res.negative_curvature))
     return -problem.value(f), new
 
