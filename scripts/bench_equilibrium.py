@@ -219,16 +219,17 @@ def one(spec: dict) -> dict:
   row.update(phases)
   save_dir = spec.get('save_dir')
   if save_dir and scene.parts.range_limited:
+    Path(save_dir).mkdir(parents=True, exist_ok=True)
     np.save(Path(save_dir) / f'{spec["n"]}_{starts[0]}.npy', positions)
   if scene.parts.range_limited and len(starts) > 1:
     # the other starts from the same packing in this process, each end state
     # compared with the first's
-    row['starts'] = {starts[0]: dict(phases, energy_difference=0., largest_shift=0.)}
+    row['start_runs'] = {starts[0]: dict(phases, energy_difference=0., largest_shift=0.)}
     for start in starts[1:]:
       end, other = _phases(scene, scene.positions, cfg, spec, dtype, start=start)
       if save_dir:
         np.save(Path(save_dir) / f'{spec["n"]}_{start}.npy', end)
-      row['starts'][start] = dict(other, energy_difference=other['main']['energy']
+      row['start_runs'][start] = dict(other, energy_difference=other['main']['energy']
                                   - phases['main']['energy'],
                                   largest_shift=_largest_shift(scene, end, positions))
   if spec.get('compare_rebuild'):
@@ -345,7 +346,7 @@ def starts_table(rows) -> str:
            f'of which to {MARK:g} | Morse-Witten CPU (s) | CPU per step (ms) | total CPU (s) | '
            'energy | energy - first | largest shift |', '|' + '---|' * 12]
   for r in rows:
-    for start, run in r.get('starts', {}).items():
+    for start, run in r.get('start_runs', {}).items():
       pre, main = run['prerelax'], run['main']
       lines.append(
           f'| {r["n"]} | {start} | {pre["steps"]} | {pre["run_cpu_s"]:.1f} | {main["steps"]} | '
@@ -428,7 +429,7 @@ def main(argv=None):
   if args.compare_rebuild:
     print()
     print(compare_table(rows))
-  if any('starts' in r for r in rows):
+  if any('start_runs' in r for r in rows):
     print()
     print(starts_table(rows))
   if args.json:
