@@ -35,7 +35,7 @@ from foam_md.bubbles import check_radii
 from foam_md.interaction import Interaction
 from foam_md.morse_witten import newton
 from foam_md.morse_witten.problem import contact_energy, contact_problem, touching_beyond_margin
-from foam_md.morse_witten.slots import Slots, build_slots
+from foam_md.morse_witten.slots import Slots, all_couples, build_slots
 from foam_md.walls import Boundary
 
 # a minimiser's slot table holds the contacts within 1.25 x the margin
@@ -137,7 +137,7 @@ class MorseWittenState:
     in_table: ``[c]`` contacts of the list the slot table holds.
     slots: the slot table ``[n, k]`` over the ``[m]`` entries.
     overflow: a bubble had more candidates than ``k`` slots, or the table
-      more contacts than ``m`` entries.
+      more contacts than ``m`` entries or more couples than ``e``.
     out_of_range: the last solve hit the convexity cap or met negative
       curvature: the contact equations have no physical solution there.
   """
@@ -153,8 +153,8 @@ class MorseWittenState:
 
   @property
   def capacity(self) -> tuple:
-    """``(k, m)``: slots per bubble, entries of the table."""
-    return self.slots.contact.shape[1], self.force.shape[0]
+    """``(k, m, e)``: slots per bubble, entries and couples of the table."""
+    return self.slots.contact.shape[1], self.force.shape[0], self.slots.couple_slot.shape[0]
 
   def list_forces(self, c: int):
     """``[c]`` the forces in the order of the contact list (0 off the table)."""
@@ -297,31 +297,40 @@ def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, boun
     near = ((con.i != con.j) | con.is_wall) & (con.overlap > -TABLE_MARGIN * margin * scale)
     return near | con.mask
 
+  def per_bubble(con, mask):
+    pair = (mask & ~con.is_wall).astype(jnp.int32)
+    count = jnp.zeros(n, jnp.int32).at[con.i].add(mask.astype(jnp.int32))
+    return count.at[jnp.where(con.is_wall, 0, con.j)].add(pair)
+
   @jax.jit
   def sizes(R, nbr):
-    """The most candidates of a bubble, and the contacts of the table, at ``R``."""
+    """The most candidates of a bubble, the contacts of the table and their
+    couples, at ``R``."""
     con = geometry(R, nbr)
-    pair = (con.mask & ~con.is_wall).astype(jnp.int32)
-    count = jnp.zeros(n, jnp.int32).at[con.i].add(con.mask.astype(jnp.int32))
-    return (jnp.max(count.at[jnp.where(con.is_wall, 0, con.j)].add(pair)),
-            jnp.sum(table_contacts(con)))
+    table = table_contacts(con)
+    in_row = per_bubble(con, table)
+    return (jnp.max(per_bubble(con, con.mask)), jnp.sum(table),
+            jnp.sum(in_row * (in_row - 1) // 2))
 
   def init(R, neighbor=None, capacity=None) -> MorseWittenState:
     """The state before the first solve (host): no contact known, no slot
-    table built. Its capacity ``(k, m)``: the most candidate contacts of a
-    bubble at ``R`` plus 4 slots (all pairs: at most ``max_contacts``), and
-    a quarter more entries than the table's contacts at ``R``; at least
-    ``capacity``."""
+    table built. Its capacity ``(k, m, e)``: the most candidate contacts of
+    a bubble at ``R`` plus 4 slots (all pairs: at most ``max_contacts``), and
+    a quarter more entries and couples than the table's contacts and their
+    couples at ``R``; at least ``capacity``."""
     c = jax.eval_shape(geometry, jnp.asarray(R), neighbor).i.shape[0]
-    most, table = (int(x) for x in sizes(jnp.asarray(R), neighbor))
-    k_min, m_min = capacity or (0, 0)
+    most, table, couples = (int(x) for x in sizes(jnp.asarray(R), neighbor))
+    k_min, m_min, e_min = capacity or (0, 0, 0)
     k = max(most + 4, k_min)
     k = max(min(k, max_contacts) if bounded else k, 1)
     m = min(max(table + max(table // 4, 16), m_min), c)
+    e = min(max(couples + max(couples // 4, 16), e_min), all_couples(n, k))
     none = -2 * jnp.ones(m, jnp.int32)
     table = jnp.full((n, k), m, jnp.int32)
     zeros_m = jnp.zeros(m, jnp.int32)
-    slots = Slots(table, table < m, jnp.zeros_like(table), zeros_m, zeros_m, jnp.zeros((), bool))
+    slots = Slots(table, table < m, jnp.zeros_like(table), zeros_m, zeros_m,
+                  jnp.full((e, 2), n * k, jnp.int32), jnp.full((n, k, k), e, jnp.int32),
+                  jnp.zeros((), bool))
     return MorseWittenState(jnp.zeros(m, radii.dtype), zeros_m, none, none, none,
                             jnp.zeros(c, bool), slots, jnp.zeros((), bool), jnp.zeros((), bool))
 
@@ -332,7 +341,7 @@ def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, boun
     and stops at ``step_tol * force_scale`` (clipped to ``[tol, max(tol, 1e-3)]``)."""
     con = geometry(R, neighbor, **kwargs)
     fixed = lax.stop_gradient(con)
-    c, (k, m) = con.i.shape[0], state.capacity
+    c, (k, m, e) = con.i.shape[0], state.capacity
     used = state.i > -2
     same = used & (state.i == fixed.i[state.index]) & (state.j == fixed.j[state.index]) \
         & (state.wall == fixed.wall[state.index])
@@ -345,7 +354,7 @@ def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, boun
       count = jnp.sum(in_table)
       index = jnp.nonzero(in_table, size=m, fill_value=0)[0].astype(jnp.int32)
       entry = jnp.arange(m) < count
-      slots = build_slots(jax.tree_util.tree_map(lambda a: a[index], fixed).set(mask=entry), n, k)
+      slots = build_slots(jax.tree_util.tree_map(lambda a: a[index], fixed).set(mask=entry), n, k, e)
       # the last forces, by place in the list, where the candidate there is unchanged
       f_list = jnp.zeros(c, state.force.dtype).at[state.index].add(jnp.where(same, state.force, 0.))
       reuse = jnp.zeros(c, jnp.int32).at[state.index].add(same.astype(jnp.int32)) > 0

@@ -118,7 +118,10 @@ def solve(problem, f0, tol, max_iterations, cg_iterations) -> SolveResult:
     bad = curved_down | ~jnp.all(jnp.isfinite(d)) | ~(jnp.vdot(g, d) < 0)
     d = jnp.where(bad, rhs / h_diag, d)
     # contacts closing from zero force: start them on the single-contact law
-    d = jnp.where(free & (f <= 0), problem.self_law(-g), d)
+    # (its fixed-point iterations cost more than the rest of a warm Newton
+    # step, and most steps close none)
+    opening = free & (f <= 0)
+    d = lax.cond(jnp.any(opening), lambda: jnp.where(opening, problem.self_law(-g), d), lambda: d)
     # round-off slack of the decrease test: Phi itself is computed to eps
     slack = 10. * eps * (jnp.abs(s.phi) + 1.)
 

@@ -24,6 +24,7 @@ from foam_md.morse_witten.newton import pcg
 from foam_md.morse_witten.slots import Slots, slot_directions
 
 green = functools.partial(physics.green, xp=jnp)
+green_slope = functools.partial(physics.green_slope, xp=jnp)
 psi = functools.partial(physics.psi, xp=jnp)
 dpsi = functools.partial(physics.dpsi, xp=jnp)
 d2psi = functools.partial(physics.d2psi, xp=jnp)
@@ -41,6 +42,7 @@ class ContactProblem:
     pair: ``[c]`` bubble-pair (not wall) candidates.
     R_i, R_j: ``[c]`` radii of the two bodies (a wall has the bubble's own:
       its contact is capped by it).
+    direction: ``[n, k, 3]`` unit vectors from each bubble to its slots.
     G: ``[n, k, k]`` Green's function between the slots of each bubble.
     f_cap: ``[c]`` the force cap just below the convexity bound.
   """
@@ -49,6 +51,7 @@ class ContactProblem:
   pair: jnp.ndarray
   R_i: jnp.ndarray
   R_j: jnp.ndarray
+  direction: jnp.ndarray
   G: jnp.ndarray
   f_cap: jnp.ndarray
 
@@ -97,7 +100,7 @@ class ContactProblem:
     """Phi at forces ``f`` ``[c]``."""
     per_contact = psi(f, self.R_i) + jnp.where(self.pair, psi(f, self.R_j), 0.) - f * self.con.overlap
     f_pad = jnp.concatenate([f, jnp.zeros(1, f.dtype)])[self.slots.contact]
-    coupling = 0.5 * jnp.einsum('nk,nkl,nl->', f_pad, self.G, f_pad)
+    coupling = coupling_energy(self.direction, f_pad, self.slots)
     return jnp.sum(jnp.where(self.con.mask, per_contact, 0.)) + coupling
 
   def value_and_grad(self, f):
@@ -145,18 +148,58 @@ class ContactProblem:
     return jnp.where(self.con.mask, jnp.minimum(f, 0.5 * self.f_cap), 0.)
 
 
+def _couple_cosines(direction, slots):
+  """``[e]`` the cosine between the two slots of each couple (0 for none)."""
+  n, k, _ = direction.shape
+  u = jnp.concatenate([direction.reshape(n * k, 3), jnp.zeros((1, 3), direction.dtype)])
+  return jnp.sum(u[slots.couple_slot[:, 0]] * u[slots.couple_slot[:, 1]], axis=-1)
+
+
+def _block(per_couple, slots):
+  """The ``[n, k, k]`` blocks of a ``[e]`` value per couple (0 off the couples)."""
+  return jnp.concatenate([per_couple, jnp.zeros(1, per_couple.dtype)])[slots.couple_of]
+
+
+@jax.custom_jvp
+def coupling_energy(direction, f_slot, slots: Slots):
+  """``1/2 f.G.f`` of every bubble: ``sum`` over couples ``G(u_a.u_b) f_a f_b``,
+  for slot directions ``[n, k, 3]`` and slot forces ``[n, k]``.
+
+  Its derivative is taken in the dense ``[n, k, k]`` blocks: the couples'
+  own (gathers from the slots) would be transposed into scatters, which
+  cost XLA's CPU more than the padded blocks' arithmetic.
+  """
+  unused = slots.couple_slot[:, 0] >= f_slot.size
+  f_flat = jnp.concatenate([f_slot.reshape(-1), jnp.zeros(1, f_slot.dtype)])
+  g = jnp.where(unused, 0., green(_couple_cosines(direction, slots)))
+  return jnp.sum(g * f_flat[slots.couple_slot[:, 0]] * f_flat[slots.couple_slot[:, 1]])
+
+
+@coupling_energy.defjvp
+def _coupling_energy_jvp(primals, tangents):
+  direction, f_slot, slots = primals
+  d_direction, d_f, _ = tangents
+  unused = slots.couple_slot[:, 0] >= f_slot.size
+  cos = _couple_cosines(direction, slots)
+  G = _block(jnp.where(unused, 0., green(cos)), slots)
+  slope = _block(jnp.where(unused, 0., green_slope(cos)), slots)
+  Gf = jnp.einsum('nkl,nl->nk', G, f_slot)
+  # d/du_a = sum_b G'(u_a.u_b) f_a f_b u_b; d/df_a = sum_b G_ab f_b
+  V = f_slot[..., None] * jnp.einsum('nkl,nld->nkd', slope * f_slot[:, None, :], direction)
+  return 0.5 * jnp.sum(f_slot * Gf), jnp.sum(V * d_direction) + jnp.sum(Gf * d_f)
+
+
 def contact_problem(con: contacts_lib.Contacts, slots: Slots, radii) -> ContactProblem:
   """The :class:`ContactProblem` of contacts ``con`` in ``slots``, radii ``[n]``."""
   pair = con.mask & ~con.is_wall
   R_i = radii[con.i]
   R_j = jnp.where(pair, radii[con.j], R_i)
   direction = slot_directions(con, slots)
-  cos = jnp.einsum('nkd,nld->nkl', direction, direction)
-  k = slots.contact.shape[1]
-  use = slots.valid[:, :, None] & slots.valid[:, None, :] & ~jnp.eye(k, dtype=bool)
-  G = jnp.where(use, green(cos), 0.)
+  n, k = slots.contact.shape
+  unused = slots.couple_slot[:, 0] >= n * k
+  G = _block(jnp.where(unused, 0., green(_couple_cosines(direction, slots))), slots)
   f_cap = physics.CONVEXITY_LIMIT * (1. - 1e-6) * jnp.minimum(R_i, R_j)
-  return ContactProblem(con, slots, pair, R_i, R_j, G, f_cap)
+  return ContactProblem(con, slots, pair, R_i, R_j, direction, G, f_cap)
 
 
 def touching_beyond_margin(problem: ContactProblem, f, capacity: int = 256):

@@ -2,7 +2,11 @@
 
 Every candidate contact gets a slot in the row of each of its bubbles (walls:
 one), so that the Green's-function coupling of a bubble's contacts is a dense
-``[n, k, k]`` block per bubble. Integer bookkeeping only, no geometry.
+``[n, k, k]`` block per bubble. The couples list the entries of those blocks
+that join two used slots, each unordered pair once: a row is padded to the
+fullest bubble's ``k``, so about a quarter of the block is used, and the
+Green's function (a logarithm) is evaluated on the couples only. Integer
+bookkeeping only, no geometry.
 """
 import jax
 import jax.numpy as jnp
@@ -20,13 +24,19 @@ class Slots:
     valid: ``[n, k]`` whether the slot is used.
     sign: ``[n, k]`` +1 where the bubble is the contact's ``i``, -1 where ``j``.
     slot_i, slot_j: ``[c]`` the slot of each contact in the rows of ``i``, ``j``.
-    overflow: a bubble had more than ``k`` candidate contacts.
+    couple_slot: ``[e, 2]`` the two slots of each couple, as indices into
+      the flattened table ``[n k]`` (``n k`` = no couple).
+    couple_of: ``[n, k, k]`` the couple of each block entry (``e`` = none).
+    overflow: a bubble had more than ``k`` candidate contacts, or the
+      blocks more than ``e`` couples.
   """
   contact: jnp.ndarray
   valid: jnp.ndarray
   sign: jnp.ndarray
   slot_i: jnp.ndarray
   slot_j: jnp.ndarray
+  couple_slot: jnp.ndarray
+  couple_of: jnp.ndarray
   overflow: jnp.ndarray
 
 
@@ -47,8 +57,34 @@ def _group_by_bubble(bubble, n):
   return order, bubble[order]
 
 
-def build_slots(con: contacts_lib.Contacts, n: int, k: int) -> Slots:
-  """Assign every candidate contact a slot in the rows of its bubble(s)."""
+def all_couples(n: int, k: int) -> int:
+  """The most couples ``n`` rows of ``k`` slots can hold."""
+  return max(n * k * (k - 1) // 2, 1)
+
+
+def _couples(valid, e):
+  """``(couple_slot, couple_of, overflow)`` of the used slots ``valid``
+  ``[n, k]``, at most ``e`` couples."""
+  n, k = valid.shape
+  upper = valid[:, :, None] & valid[:, None, :] & jnp.triu(jnp.ones((k, k), bool), 1)
+  flat = upper.reshape(-1)
+  # a couple's number is its rank among the used upper entries, row by row
+  rank = (jnp.cumsum(flat) - 1).reshape(n, k, k).astype(jnp.int32)
+  (entry,) = jnp.nonzero(flat, size=e, fill_value=n * k * k)
+  entry = entry.astype(jnp.int32)
+  row, a, b = entry // (k * k), entry // k % k, entry % k
+  unused = entry >= n * k * k
+  couple_slot = jnp.stack([jnp.where(unused, n * k, row * k + a),
+                           jnp.where(unused, n * k, row * k + b)], axis=-1)
+  lower, rank_t = jnp.swapaxes(upper, 1, 2), jnp.swapaxes(rank, 1, 2)
+  couple_of = jnp.where(upper & (rank < e), rank, jnp.where(lower & (rank_t < e), rank_t, e))
+  return couple_slot, couple_of, jnp.sum(flat) > e
+
+
+def build_slots(con: contacts_lib.Contacts, n: int, k: int, e: int = None) -> Slots:
+  """Assign every candidate contact a slot in the rows of its bubble(s), and
+  list the couples of each row (at most ``e``; default :func:`all_couples`,
+  which never overflows)."""
   c = con.i.shape[0]
   pair = con.mask & ~con.is_wall
   bubble = jnp.concatenate([jnp.where(con.mask, con.i, n), jnp.where(pair, con.j, n)])
@@ -64,7 +100,9 @@ def build_slots(con: contacts_lib.Contacts, n: int, k: int) -> Slots:
   table = jnp.full((n, k), c, jnp.int32).at[rows, rank].set(which[order], mode='drop')
   signs = jnp.zeros((n, k), jnp.int32).at[rows, rank].set(sign[order], mode='drop')
   slot = jnp.minimum(slot, k - 1)
-  return Slots(table, table < c, signs, slot[:c], slot[c:], overflow)
+  couple_slot, couple_of, too_many = _couples(table < c, all_couples(n, k) if e is None else e)
+  return Slots(table, table < c, signs, slot[:c], slot[c:], couple_slot, couple_of,
+               overflow | too_many)
 
 
 def slot_directions(con: contacts_lib.Contacts, slots: Slots):
