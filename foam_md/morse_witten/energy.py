@@ -154,7 +154,7 @@ class MorseWittenState:
   @property
   def capacity(self) -> tuple:
     """``(k, m, e)``: slots per bubble, entries and couples of the table."""
-    return self.slots.contact.shape[1], self.force.shape[0], self.slots.couple_slot.shape[0]
+    return self.slots.contact.shape[1], self.force.shape[0], self.slots.couple_entry.shape[0]
 
   def list_forces(self, c: int):
     """``[c]`` the forces in the order of the contact list (0 off the table)."""
@@ -329,7 +329,7 @@ def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, boun
     table = jnp.full((n, k), m, jnp.int32)
     zeros_m = jnp.zeros(m, jnp.int32)
     slots = Slots(table, table < m, jnp.zeros_like(table), zeros_m, zeros_m,
-                  jnp.full((e, 2), n * k, jnp.int32), jnp.full((n, k, k), e, jnp.int32),
+                  jnp.full(e, n * k * k, jnp.int32), jnp.full((n, k, k), e, jnp.int32),
                   jnp.zeros((), bool))
     return MorseWittenState(jnp.zeros(m, radii.dtype), zeros_m, none, none, none,
                             jnp.zeros(c, bool), slots, jnp.zeros((), bool), jnp.zeros((), bool))

@@ -148,41 +148,37 @@ class ContactProblem:
     return jnp.where(self.con.mask, jnp.minimum(f, 0.5 * self.f_cap), 0.)
 
 
-def _couple_cosines(direction, slots):
-  """``[e]`` the cosine between the two slots of each couple (0 for none)."""
+def _couple_green(direction, slots: Slots, slope=False):
+  """``[n, k, k]`` blocks of the Green's function (and of its slope in the
+  cosine, with ``slope``) from the slot directions ``[n, k, 3]``: the
+  cosines of all entries, the function on the couples."""
   n, k, _ = direction.shape
-  u = jnp.concatenate([direction.reshape(n * k, 3), jnp.zeros((1, 3), direction.dtype)])
-  return jnp.sum(u[slots.couple_slot[:, 0]] * u[slots.couple_slot[:, 1]], axis=-1)
+  # written out: XLA's CPU runs a batched product over 3 components at half the speed
+  cos = sum(direction[:, :, None, d] * direction[:, None, :, d] for d in range(3))
+  cos = cos.reshape(n * k * k)
+  cos = jnp.concatenate([cos, jnp.zeros(1, cos.dtype)])[slots.couple_entry]
+  unused = slots.couple_entry >= n * k * k
 
-
-def _block(per_couple, slots):
-  """The ``[n, k, k]`` blocks of a ``[e]`` value per couple (0 off the couples)."""
-  return jnp.concatenate([per_couple, jnp.zeros(1, per_couple.dtype)])[slots.couple_of]
+  def block(per_couple):
+    return jnp.concatenate([jnp.where(unused, 0., per_couple),
+                            jnp.zeros(1, cos.dtype)])[slots.couple_of]
+  return (block(green(cos)), block(green_slope(cos))) if slope else block(green(cos))
 
 
 @jax.custom_jvp
 def coupling_energy(direction, f_slot, slots: Slots):
-  """``1/2 f.G.f`` of every bubble: ``sum`` over couples ``G(u_a.u_b) f_a f_b``,
-  for slot directions ``[n, k, 3]`` and slot forces ``[n, k]``.
-
-  Its derivative is taken in the dense ``[n, k, k]`` blocks: the couples'
-  own (gathers from the slots) would be transposed into scatters, which
-  cost XLA's CPU more than the padded blocks' arithmetic.
-  """
-  unused = slots.couple_slot[:, 0] >= f_slot.size
-  f_flat = jnp.concatenate([f_slot.reshape(-1), jnp.zeros(1, f_slot.dtype)])
-  g = jnp.where(unused, 0., green(_couple_cosines(direction, slots)))
-  return jnp.sum(g * f_flat[slots.couple_slot[:, 0]] * f_flat[slots.couple_slot[:, 1]])
+  """``1/2 f.G.f`` of every bubble, for slot directions ``[n, k, 3]`` and
+  slot forces ``[n, k]``. Its derivative is written out: the Green's
+  function's own would be transposed from the gathers of the couples into
+  scatters, which cost XLA's CPU more than the blocks' arithmetic."""
+  return 0.5 * jnp.einsum('nk,nkl,nl->', f_slot, _couple_green(direction, slots), f_slot)
 
 
 @coupling_energy.defjvp
 def _coupling_energy_jvp(primals, tangents):
   direction, f_slot, slots = primals
   d_direction, d_f, _ = tangents
-  unused = slots.couple_slot[:, 0] >= f_slot.size
-  cos = _couple_cosines(direction, slots)
-  G = _block(jnp.where(unused, 0., green(cos)), slots)
-  slope = _block(jnp.where(unused, 0., green_slope(cos)), slots)
+  G, slope = _couple_green(direction, slots, slope=True)
   Gf = jnp.einsum('nkl,nl->nk', G, f_slot)
   # d/du_a = sum_b G'(u_a.u_b) f_a f_b u_b; d/df_a = sum_b G_ab f_b
   V = f_slot[..., None] * jnp.einsum('nkl,nld->nkd', slope * f_slot[:, None, :], direction)
@@ -195,9 +191,7 @@ def contact_problem(con: contacts_lib.Contacts, slots: Slots, radii) -> ContactP
   R_i = radii[con.i]
   R_j = jnp.where(pair, radii[con.j], R_i)
   direction = slot_directions(con, slots)
-  n, k = slots.contact.shape
-  unused = slots.couple_slot[:, 0] >= n * k
-  G = _block(jnp.where(unused, 0., green(_couple_cosines(direction, slots))), slots)
+  G = _couple_green(direction, slots)
   f_cap = physics.CONVEXITY_LIMIT * (1. - 1e-6) * jnp.minimum(R_i, R_j)
   return ContactProblem(con, slots, pair, R_i, R_j, direction, G, f_cap)
 

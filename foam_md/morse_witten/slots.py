@@ -24,8 +24,9 @@ class Slots:
     valid: ``[n, k]`` whether the slot is used.
     sign: ``[n, k]`` +1 where the bubble is the contact's ``i``, -1 where ``j``.
     slot_i, slot_j: ``[c]`` the slot of each contact in the rows of ``i``, ``j``.
-    couple_slot: ``[e, 2]`` the two slots of each couple, as indices into
-      the flattened table ``[n k]`` (``n k`` = no couple).
+    couple_entry: ``[e]`` the block entry ``(row, a, b)``, ``a < b``, of each
+      couple, as an index into the flattened blocks ``[n k k]`` (``n k k`` =
+      no couple).
     couple_of: ``[n, k, k]`` the couple of each block entry (``e`` = none).
     overflow: a bubble had more than ``k`` candidate contacts, or the
       blocks more than ``e`` couples.
@@ -35,7 +36,7 @@ class Slots:
   sign: jnp.ndarray
   slot_i: jnp.ndarray
   slot_j: jnp.ndarray
-  couple_slot: jnp.ndarray
+  couple_entry: jnp.ndarray
   couple_of: jnp.ndarray
   overflow: jnp.ndarray
 
@@ -63,22 +64,17 @@ def all_couples(n: int, k: int) -> int:
 
 
 def _couples(valid, e):
-  """``(couple_slot, couple_of, overflow)`` of the used slots ``valid``
+  """``(couple_entry, couple_of, overflow)`` of the used slots ``valid``
   ``[n, k]``, at most ``e`` couples."""
   n, k = valid.shape
   upper = valid[:, :, None] & valid[:, None, :] & jnp.triu(jnp.ones((k, k), bool), 1)
   flat = upper.reshape(-1)
   # a couple's number is its rank among the used upper entries, row by row
   rank = (jnp.cumsum(flat) - 1).reshape(n, k, k).astype(jnp.int32)
-  (entry,) = jnp.nonzero(flat, size=e, fill_value=n * k * k)
-  entry = entry.astype(jnp.int32)
-  row, a, b = entry // (k * k), entry // k % k, entry % k
-  unused = entry >= n * k * k
-  couple_slot = jnp.stack([jnp.where(unused, n * k, row * k + a),
-                           jnp.where(unused, n * k, row * k + b)], axis=-1)
+  entry = jnp.nonzero(flat, size=e, fill_value=n * k * k)[0].astype(jnp.int32)
   lower, rank_t = jnp.swapaxes(upper, 1, 2), jnp.swapaxes(rank, 1, 2)
   couple_of = jnp.where(upper & (rank < e), rank, jnp.where(lower & (rank_t < e), rank_t, e))
-  return couple_slot, couple_of, jnp.sum(flat) > e
+  return entry, couple_of, jnp.sum(flat) > e
 
 
 def build_slots(con: contacts_lib.Contacts, n: int, k: int, e: int = None) -> Slots:
@@ -100,8 +96,8 @@ def build_slots(con: contacts_lib.Contacts, n: int, k: int, e: int = None) -> Sl
   table = jnp.full((n, k), c, jnp.int32).at[rows, rank].set(which[order], mode='drop')
   signs = jnp.zeros((n, k), jnp.int32).at[rows, rank].set(sign[order], mode='drop')
   slot = jnp.minimum(slot, k - 1)
-  couple_slot, couple_of, too_many = _couples(table < c, all_couples(n, k) if e is None else e)
-  return Slots(table, table < c, signs, slot[:c], slot[c:], couple_slot, couple_of,
+  couple_entry, couple_of, too_many = _couples(table < c, all_couples(n, k) if e is None else e)
+  return Slots(table, table < c, signs, slot[:c], slot[c:], couple_entry, couple_of,
                overflow | too_many)
 
 
