@@ -12,6 +12,7 @@ moduli / relaxation.
 
     python scripts/bench_moduli.py [--n 1000] [--liquid-fraction 0.2] [--models durian,morse_witten]
     python scripts/bench_moduli.py --n 4000 --state end.npy    # a relaxed state, no relaxation
+    python scripts/bench_moduli.py --n 10000 --state end.npy --no-colamd --repeat 1
 
 Morse-Witten rows also give the moduli with SuperLU's default column
 ordering (COLAMD, before issue 20) beside the symmetric minimum-degree
@@ -54,6 +55,9 @@ def main():
   parser.add_argument('--models', default='durian,morse_witten')
   parser.add_argument('--repeat', type=int, default=2)
   parser.add_argument('--state', help="a relaxed Morse-Witten state of bench_equilibrium's foam")
+  parser.add_argument('--no-colamd', action='store_true',
+                      help='with --state: time the moduli alone, without the COLAMD comparison '
+                           '(for foams on the iterative route, where both would be MINRES)')
   args = parser.parse_args()
   if args.state:
     return from_state(args)
@@ -151,6 +155,8 @@ def from_state(args):
   scene = jobs.build_scene(foam_config(MorseWitten(), args.n))
   R = jax.numpy.asarray(np.load(args.state))
   neighbor = scene.allocate(R)
+  if args.no_colamd:
+    return time_moduli(scene, R, neighbor, args.repeat)
   m, now, before, diff = compare_lu(scene, R, neighbor, args.repeat)
   print('| N | moduli CPU, symmetric ordering (s) | moduli CPU, COLAMD (s) | ratio | '
         'largest relative difference | converged | B | G | peak RSS (MB) |')
@@ -158,6 +164,33 @@ def from_state(args):
   print(f'| {args.n} | {now:.1f} | {before:.1f} | {before / now:.2f} | {diff:.1e} | '
         f'{m.converged} | {m.bulk:.5g} | {m.shear:.5g} | '
         f'{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} |')
+  return 0
+
+
+def time_moduli(scene, R, neighbor, repeat):
+  """CPU and wall seconds of ``repeat`` calls of the moduli at ``R`` (the
+  first compiles the local Hessians), and the route they took."""
+  import resource
+  route = 'LU'
+  real = mechanics._minres
+
+  def minres(*args):
+    nonlocal route
+    route = 'MINRES'
+    return real(*args)
+  mechanics._minres = minres
+  print('| N | call | route | CPU (s) | wall (s) | converged | B | G | peak RSS (MB) |')
+  print('|---|---|---|---|---|---|---|---|---|')
+  try:
+    for call in range(repeat):
+      c, w = time.process_time(), time.perf_counter()
+      m = mechanics.moduli(scene, R, neighbor)
+      print(f'| {len(R)} | {"first (compiles)" if call == 0 else call + 1} | {route} | '
+            f'{time.process_time() - c:.1f} | {time.perf_counter() - w:.1f} | {m.converged} | '
+            f'{m.bulk:.6g} | {m.shear:.6g} | '
+            f'{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} |', flush=True)
+  finally:
+    mechanics._minres = real
   return 0
 
 
