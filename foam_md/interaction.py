@@ -14,7 +14,8 @@ empty state for stateless transformations, an :class:`Interaction` is
 
 A state is a pytree with ``overflow`` (traced bool: it ran out of capacity,
 redo the work with a larger one), ``capacity`` (host int, a tuple of ints
-for a state with several sizes, or None for a state without one) and ``out_of_range`` (traced bool: the last evaluation
+for a state with several sizes, or None for a state without one) and
+``out_of_range`` (traced bool: the last evaluation
 left the model's range of validity, e.g. the Morse-Witten contact equations
 lost their solution; a run stops at the step where that happens). Durian and the external fields have an empty state; the
 Morse-Witten state holds the last contact forces and the slot table

@@ -284,7 +284,8 @@ class MorseWitten(Params, tag='morse_witten', tag_field='name', kw_only=True):
               else contacts_lib.all_pairs(radii.shape[0]))
       con = contacts_lib.all_contacts(space.displacement, R, radii, i, j, walls, self.margin,
                                       **kwargs)
-      return durian_lib.ContactForces(con, jnp.where(con.mask, state.list_forces(con.i.shape[0]), 0.))
+      force = state.list_forces(con.i.shape[0])
+      return durian_lib.ContactForces(con, jnp.where(con.mask, force, 0.))
     # a fixed bubble's contacts shape its free neighbours through G: the
     # minimiser keeps every contact
     return ModelParts(neighbor_fn, energy, fns.evaluate, fns.interaction, neighbor_fn,

@@ -85,17 +85,17 @@ def test_coupling_energy_and_its_derivatives_match_the_dense_formula():
 
 def _packing():
   """A relaxed (Durian) periodic packing of 64 bubbles, its Morse-Witten
-  scene's functions and neighbour list."""
+  scene's parts (the minimiser's interaction, the analysis's evaluation)
+  and neighbour list."""
   R, radii, box = bubbles.to_arrays(structures.random_packing(64, 0.2, polydispersity=0.1, seed=0))
   R = Scene(R, radii, box, Durian(), neighbor_list=True).equilibrate(force_tol=1e-8).position
   scene = Scene(R, radii, box, MorseWitten(), neighbor_list=True)
-  fns = mw.morse_witten_functions(scene.space.displacement, radii, neighbor=True)
-  return jnp.asarray(R), fns, scene.allocate(jnp.asarray(R))
+  return jnp.asarray(R), scene.parts, scene.allocate(jnp.asarray(R))
 
 
 def test_minimiser_state_gives_the_energy_and_forces_of_a_solve_from_scratch():
-  R, fns, nbr = _packing()
-  interaction = fns.interaction
+  R, parts, nbr = _packing()
+  interaction = parts.minimised
   state = interaction.init(R, nbr)
   k, m, e = state.capacity
   c = nbr.idx.shape[1]
@@ -108,7 +108,7 @@ def test_minimiser_state_gives_the_energy_and_forces_of_a_solve_from_scratch():
     return energy, grad, new
   energy, grad, state = step(R, state)
   assert not bool(state.overflow) and not bool(state.out_of_range)
-  e_ref, g_ref, sol = jax.jit(lambda R: fns.evaluate(R, nbr))(R)
+  e_ref, g_ref, sol = jax.jit(lambda R: parts.evaluate(R, nbr))(R)
   assert bool(sol.valid) and np.sum(np.asarray(sol.force) > 0) > 80
   assert abs(float(energy) - float(e_ref)) < 1e-12 * abs(float(e_ref))
   np.testing.assert_allclose(grad, g_ref, rtol=0, atol=1e-11)
@@ -118,14 +118,14 @@ def test_minimiser_state_gives_the_energy_and_forces_of_a_solve_from_scratch():
   # a warm step from those forces to a nearby state: the same again
   moved = R + 1e-3 * jax.random.normal(jax.random.PRNGKey(0), R.shape)
   energy, grad, _ = step(moved, state)
-  e_ref, g_ref, _ = jax.jit(lambda R: fns.evaluate(R, nbr))(moved)
+  e_ref, g_ref, _ = jax.jit(lambda R: parts.evaluate(R, nbr))(moved)
   assert abs(float(energy) - float(e_ref)) < 1e-12 * abs(float(e_ref))
   np.testing.assert_allclose(grad, g_ref, rtol=0, atol=1e-11)
 
 
 def test_table_with_too_few_entries_or_couples_is_flagged():
-  R, fns, nbr = _packing()
-  interaction = fns.interaction
+  R, parts, nbr = _packing()
+  interaction = parts.minimised
   # sized where the bubbles are far apart: hardly any contact, so few
   # entries and couples; the same slots per bubble as the packing's
   sparse = interaction.init(R * 1.3, nbr, capacity=(interaction.init(R, nbr).capacity[0], 0, 0))

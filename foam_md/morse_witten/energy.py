@@ -347,29 +347,31 @@ def _warm_interaction(geometry, solve_problem, radii, margin, max_contacts, boun
         & (state.wall == fixed.wall[state.index])
 
     def keep():
-      return state.index, state.in_table, state.slots, jnp.zeros((), bool), state.force, same
+      return (state.index, (state.i, state.j, state.wall), state.in_table, state.slots,
+              jnp.zeros((), bool), state.force, same)
 
     def rebuild():
       in_table = table_contacts(fixed)
       count = jnp.sum(in_table)
       index = jnp.nonzero(in_table, size=m, fill_value=0)[0].astype(jnp.int32)
       entry = jnp.arange(m) < count
-      slots = build_slots(jax.tree_util.tree_map(lambda a: a[index], fixed).set(mask=entry), n, k, e)
+      ids = tuple(jnp.where(entry, x[index], -2) for x in (fixed.i, fixed.j, fixed.wall))
+      slots = build_slots(jax.tree_util.tree_map(lambda a: a[index], fixed).set(mask=entry),
+                          n, k, e)
       # the last forces, by place in the list, where the candidate there is unchanged
       f_list = jnp.zeros(c, state.force.dtype).at[state.index].add(jnp.where(same, state.force, 0.))
       reuse = jnp.zeros(c, jnp.int32).at[state.index].add(same.astype(jnp.int32)) > 0
-      return index, in_table, slots, count > m, f_list[index], reuse[index] & entry
+      return index, ids, in_table, slots, count > m, f_list[index], reuse[index] & entry
 
-    index, in_table, slots, too_many, f0, reuse = lax.cond(
+    index, ids, in_table, slots, too_many, f0, reuse = lax.cond(
         jnp.all(same | ~used) & ~jnp.any(fixed.mask & ~state.in_table), keep, rebuild)
-    entry = jnp.arange(m) < jnp.sum(in_table)
+    entry = ids[0] > -2
     sub = jax.tree_util.tree_map(lambda a: a[index], con)
     sub = sub.set(mask=sub.mask & entry)
     problem = contact_problem(sub, slots, radii)
     solve_tol = jnp.clip(step_tol * force_scale, tol, max(tol, 1e-3))
     res = solve_problem(problem.stopped(), f0, reuse, solve_tol)
     f = lax.stop_gradient(res.force)
-    ids = [jnp.where(entry, x[index], -2) for x in (fixed.i, fixed.j, fixed.wall)]
     new = lax.stop_gradient(MorseWittenState(f, index, *ids, in_table, slots,
                                              slots.overflow | too_many,
                                              problem.at_limit(f) | res.negative_curvature))
